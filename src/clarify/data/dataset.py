@@ -1,0 +1,146 @@
+"""The in-memory offline dataset and its reward-free view for learners."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clarify.errors import ClarifyError
+from clarify.tasks import TaskSpec, get_task
+
+
+@dataclass(frozen=True)
+class TransitionView:
+    """What learners may see of a dataset: everything except rewards and success flags.
+
+    Reward models, encoders and selectors receive this view, so the true reward cannot leak into
+    learning (DESIGN.md: only the teacher and the evaluator see it).
+    """
+
+    task: str
+    observations: np.ndarray
+    actions: np.ndarray
+    next_observations: np.ndarray
+    timeouts: np.ndarray
+    terminals: np.ndarray
+    episode_starts: np.ndarray
+    episode_lengths: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    @property
+    def timesteps(self) -> np.ndarray:
+        """Time index of every transition inside its episode (0-based)."""
+        return _timesteps(self.episode_starts, self.episode_lengths, len(self))
+
+
+@dataclass
+class OfflineDataset:
+    """A D4RL-style transition dataset; episodes are contiguous and end at a timeout or terminal."""
+
+    task: str
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminals: np.ndarray
+    timeouts: np.ndarray
+    success: np.ndarray | None = None
+    source: str = "unknown"
+    quality: float = float("nan")
+    seed: int = -1
+    qpos: np.ndarray | None = None
+    """Optional simulator positions per transition (D4RL's ``infos/qpos``), for rendering."""
+    qvel: np.ndarray | None = None
+    variation: np.ndarray | None = None
+    """Optional Metaworld task variation per transition, for rendering."""
+    episode_starts: np.ndarray = field(init=False, repr=False)
+    episode_lengths: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        ends = np.flatnonzero(self.timeouts | self.terminals)
+        n = len(self.observations)
+        if n == 0 or len(ends) == 0 or ends[-1] != n - 1:
+            raise ClarifyError("dataset: the last transition must end an episode (timeouts or terminals)")
+        self.episode_starts = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
+        self.episode_lengths = (ends + 1 - self.episode_starts).astype(np.int64)
+
+    @property
+    def spec(self) -> TaskSpec:
+        return get_task(self.task)
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_starts)
+
+    @property
+    def next_observations(self) -> np.ndarray:
+        """s' for each transition; an episode's last step repeats its own state (no bootstrap needed:
+        Metaworld has no terminals and the last step of a truncated episode is never a target)."""
+        nxt = np.empty_like(self.observations)
+        nxt[:-1] = self.observations[1:]
+        ends = self.episode_starts + self.episode_lengths - 1
+        nxt[ends] = self.observations[ends]
+        return nxt
+
+    @property
+    def r_avg(self) -> float:
+        """Mean per-step true reward over the dataset (the skip threshold's scale, Section 5.1)."""
+        return float(self.rewards.mean())
+
+    def episode_returns(self) -> np.ndarray:
+        return np.add.reduceat(self.rewards.astype(np.float64), self.episode_starts)
+
+    def episode_success(self) -> np.ndarray | None:
+        """Whether each episode had any success step (the paper's success criterion)."""
+        if self.success is None:
+            return None
+        return np.maximum.reduceat(self.success.astype(np.int8), self.episode_starts).astype(bool)
+
+    def view(self) -> TransitionView:
+        """The reward-free view handed to learners."""
+        return TransitionView(
+            task=self.task,
+            observations=self.observations,
+            actions=self.actions,
+            next_observations=self.next_observations,
+            timeouts=self.timeouts,
+            terminals=self.terminals,
+            episode_starts=self.episode_starts,
+            episode_lengths=self.episode_lengths,
+        )
+
+    def info(self) -> dict:
+        """Summary statistics, as printed by ``clarify data info``."""
+        spec = self.spec
+        returns = self.episode_returns()
+        success = self.episode_success()
+        return {
+            "task": self.task,
+            "source": self.source,
+            "quality": None if np.isnan(self.quality) else self.quality,
+            "seed": self.seed,
+            "transitions": len(self),
+            "episodes": self.n_episodes,
+            "obs_dim": int(self.observations.shape[1]),
+            "act_dim": int(self.actions.shape[1]),
+            "metric": spec.metric,
+            "r_avg": self.r_avg,
+            "episode_length": {"min": int(self.episode_lengths.min()), "max": int(self.episode_lengths.max())},
+            "episode_return": {
+                "mean": float(returns.mean()),
+                "min": float(returns.min()),
+                "max": float(returns.max()),
+                "std": float(returns.std()),
+            },
+            "episode_success_rate": None if success is None else float(success.mean()),
+            "has_physics_state": self.qpos is not None,
+        }
+
+
+def _timesteps(starts: np.ndarray, lengths: np.ndarray, n: int) -> np.ndarray:
+    return np.arange(n, dtype=np.int64) - np.repeat(starts, lengths)

@@ -1,0 +1,7 @@
+"""Queries, candidate sampling, teachers and the preference buffer."""
+
+from clarify.feedback.buffer import PreferenceBuffer
+from clarify.feedback.queries import FIRST, NO_COP, SECOND, sample_queries
+from clarify.feedback.teacher import ScriptedTeacher, TeacherConfig
+
+__all__ = ["FIRST", "SECOND", "NO_COP", "PreferenceBuffer", "ScriptedTeacher", "TeacherConfig", "sample_queries"]

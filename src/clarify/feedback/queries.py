@@ -1,0 +1,24 @@
+"""A query is a pair of segment start indices; pools of them are ``(n, 2)`` int64 arrays."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from clarify.data.segments import SegmentIndex
+
+FIRST = 0
+"""Label: the first segment (``start0``) is preferred."""
+SECOND = 1
+"""Label: the second segment (``start1``) is preferred."""
+NO_COP = 2
+"""Label: the teacher cannot compare the two segments ("no_cop"); excluded from reward learning."""
+
+
+def sample_queries(index: SegmentIndex, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` queries with both segments drawn uniformly and independently; never the same segment twice."""
+    starts = index.sample(rng, 2 * n).reshape(n, 2)
+    same = starts[:, 0] == starts[:, 1]
+    while same.any():
+        starts[same, 1] = index.sample(rng, int(same.sum()))
+        same = starts[:, 0] == starts[:, 1]
+    return starts

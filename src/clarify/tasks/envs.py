@@ -1,0 +1,130 @@
+"""Seeded environment construction for Metaworld v3 and DMControl tasks.
+
+Every env returned here is a ``gymnasium.Env`` with float32 observations, actions in [-1, 1],
+the task's horizon as a time limit, and ``info["success"]`` (Metaworld only). Metaworld envs have
+the goal observable (as in LiRE's data) and draw one of the 50 task variations on each reset
+from the env's own seeded RNG; ``reset(options={"variation": k})`` picks variation k instead.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from clarify.tasks.registry import TaskSpec, get_task
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+N_VARIATIONS = 50
+"""Metaworld's MT1 benchmark provides 50 goal/object variations per task."""
+
+
+class MetaworldEnv(gym.Env):
+    """One Metaworld v3 task with explicit, seeded choice of the task variation."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: str = "corner"):
+        import metaworld
+
+        benchmark = metaworld.MT1(spec.env_id, seed=seed)
+        kwargs: dict[str, Any] = {}
+        if render_size is not None:
+            kwargs = dict(render_mode="rgb_array", camera_name=camera, width=render_size, height=render_size)
+        self._env = benchmark.train_classes[spec.env_id](**kwargs)
+        self._env.seed(seed)
+        self._variations = benchmark.train_tasks
+        self.task = spec
+        self.variation = -1
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.act_dim,), np.float32)
+        self.np_random = np.random.default_rng(seed)
+        self._steps = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
+        options = options or {}
+        self.variation = int(options.get("variation", self.np_random.integers(len(self._variations))))
+        self._env.set_task(self._variations[self.variation])
+        obs, info = self._env.reset()
+        self._steps = 0
+        return obs.astype(np.float32), {"variation": self.variation}
+
+    def step(self, action):
+        obs, reward, _, truncated, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._steps += 1
+        truncated = truncated or self._steps >= self.task.horizon
+        return obs.astype(np.float32), float(reward), False, truncated, {"success": bool(info["success"])}
+
+    def physics_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(qpos, qvel) of the simulator, enough to redraw this moment."""
+        return self._env.data.qpos.copy(), self._env.data.qvel.copy()
+
+    def set_physics_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        self._env.set_state(qpos, qvel)
+
+    def render(self) -> np.ndarray:
+        # Metaworld's corner cameras look at the scene upside down (NOTES.md): flip rows.
+        return np.ascontiguousarray(self._env.render()[::-1])
+
+    def close(self) -> None:
+        self._env.close()
+
+
+class DMCEnv(gym.Env):
+    """A DMControl suite task with flattened observations (keys in the suite's order)."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: int = 0):
+        from dm_control import suite
+
+        domain, task = spec.env_id.split("-", 1)
+        self._env = suite.load(domain, task, task_kwargs={"random": int(seed)})
+        self.task = spec
+        self._render_size = render_size or 128
+        self._camera = camera
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.act_dim,), np.float32)
+
+    @staticmethod
+    def _flat(obs: dict) -> np.ndarray:
+        return np.concatenate([np.asarray(v, np.float32).ravel() for v in obs.values()])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._env.task._random = np.random.RandomState(seed)
+        ts = self._env.reset()
+        return self._flat(ts.observation), {}
+
+    def step(self, action):
+        ts = self._env.step(np.clip(action, -1.0, 1.0))
+        return self._flat(ts.observation), float(ts.reward or 0.0), False, ts.last(), {}
+
+    def physics_state(self) -> tuple[np.ndarray, np.ndarray]:
+        data = self._env.physics.data
+        return data.qpos.copy(), data.qvel.copy()
+
+    def set_physics_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        physics = self._env.physics
+        with physics.reset_context():
+            physics.data.qpos[:] = qpos
+            physics.data.qvel[:] = qvel
+
+    def render(self) -> np.ndarray:
+        return self._env.physics.render(self._render_size, self._render_size, camera_id=self._camera)
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def make_env(task: str | TaskSpec, seed: int, render_size: int | None = None) -> MetaworldEnv | DMCEnv:
+    """Build a seeded env for ``task``; pass ``render_size`` to enable ``render()``."""
+    spec = get_task(task) if isinstance(task, str) else task
+    if spec.suite == "metaworld":
+        return MetaworldEnv(spec, seed, render_size)
+    return DMCEnv(spec, seed, render_size)

@@ -1,0 +1,68 @@
+"""The nine tasks of the paper (Section 5.1), with the appendix tables' dataset quality and budget."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+from clarify.errors import ClarifyError
+
+Suite = Literal["metaworld", "dmc"]
+Metric = Literal["success_rate", "return"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static facts about one task."""
+
+    name: str
+    """Short name used everywhere in this project, e.g. ``dial-turn``."""
+    suite: Suite
+    """``metaworld`` (v3) or ``dmc`` (DeepMind Control Suite)."""
+    env_id: str
+    """The simulator's own id: Metaworld env name or ``domain-task`` for DMControl."""
+    obs_dim: int
+    act_dim: int
+    horizon: int
+    """Episode length in steps (truncation only)."""
+    metric: Metric
+    """``success_rate`` (percent of episodes with any success) or mean episodic ``return``."""
+    paper_quality: float
+    """Dataset quality of the paper's Table 7: replay buffer size = quality x 100,000 per seed."""
+    paper_feedback: int
+    """Total feedback N_total of the paper's Table 8."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _mw(name: str, quality: float) -> TaskSpec:
+    return TaskSpec(name, "metaworld", f"{name}-v3", 39, 4, 500, "success_rate", quality, 1000)
+
+
+TASKS: dict[str, TaskSpec] = {
+    t.name: t
+    for t in [
+        _mw("box-close", 9.0),
+        _mw("dial-turn", 3.5),
+        _mw("drawer-open", 1.0),
+        _mw("handle-pull-side", 2.5),
+        _mw("hammer", 5.0),
+        _mw("peg-insert-side", 5.0),
+        _mw("sweep-into", 1.5),
+        TaskSpec("cheetah-run", "dmc", "cheetah-run", 17, 6, 1000, "return", 6.0, 500),
+        TaskSpec("walker-walk", "dmc", "walker-walk", 24, 6, 1000, "return", 1.0, 200),
+    ]
+}
+
+
+def task_names() -> list[str]:
+    return list(TASKS)
+
+
+def get_task(name: str) -> TaskSpec:
+    """Look a task up by its short name (a trailing ``-v3`` is accepted)."""
+    key = name.removesuffix("-v3")
+    if key not in TASKS:
+        raise ClarifyError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    return TASKS[key]
