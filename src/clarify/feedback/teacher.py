@@ -5,7 +5,6 @@ The teacher is the only part of the learning loop that reads true rewards.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -32,8 +31,8 @@ class TeacherConfig:
 
     skip_rate: float = 0.5
     """epsilon: answer no_cop when |R0 - R1| < epsilon * H * r_avg (paper Eq. in Section 5.1)."""
-    rationality: float = math.inf
-    """Boltzmann beta: P(second) = sigmoid(beta * (R1 - R0)); inf = always the better segment."""
+    rationality: float | None = None
+    """Boltzmann beta: P(second) = sigmoid(beta * (R1 - R0)); None = always the better segment."""
     myopic_discount: float = 1.0
     """gamma: weight reward t steps before the segment's end by gamma**t when comparing."""
     mistake_prob: float = 0.0
@@ -44,7 +43,7 @@ class TeacherConfig:
     def validate(self) -> None:
         if not 0.0 <= self.skip_rate:
             raise ClarifyError(f"skip rate must be >= 0, got {self.skip_rate}")
-        if not self.rationality > 0:
+        if self.rationality is not None and not self.rationality > 0:
             raise ClarifyError(f"rationality must be > 0, got {self.rationality}")
         if not 0.0 < self.myopic_discount <= 1.0:
             raise ClarifyError(f"myopic discount must be in (0, 1], got {self.myopic_discount}")
@@ -94,7 +93,7 @@ class ScriptedTeacher:
             seg = self._rewards[self._segments.steps(queries)]  # (n, 2, H)
             returns = seg @ weights
         diff = returns[:, 1] - returns[:, 0]
-        if math.isinf(cfg.rationality):
+        if cfg.rationality is None:
             second = diff > 0
         else:
             p_second = 1.0 / (1.0 + np.exp(-np.clip(cfg.rationality * diff, -500, 500)))

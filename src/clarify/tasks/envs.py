@@ -36,6 +36,7 @@ class MetaworldEnv(gym.Env):
             kwargs = dict(render_mode="rgb_array", camera_name=camera, width=render_size, height=render_size)
         self._env = benchmark.train_classes[spec.env_id](**kwargs)
         self._env.seed(seed)
+        self._camera = camera
         self._variations = benchmark.train_tasks
         self.task = spec
         self.variation = -1
@@ -66,6 +67,13 @@ class MetaworldEnv(gym.Env):
 
     def set_physics_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         self._env.set_state(qpos, qvel)
+
+    def mujoco(self):
+        """Raw ``(mujoco.MjModel, mujoco.MjData)`` and the render camera's id."""
+        import mujoco
+
+        model = self._env.model
+        return model, self._env.data, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self._camera)
 
     def render(self) -> np.ndarray:
         # Metaworld's corner cameras look at the scene upside down (NOTES.md): flip rows.
@@ -114,6 +122,11 @@ class DMCEnv(gym.Env):
         with physics.reset_context():
             physics.data.qpos[:] = qpos
             physics.data.qvel[:] = qvel
+
+    def mujoco(self):
+        """Raw ``(mujoco.MjModel, mujoco.MjData)`` and the render camera's id."""
+        physics = self._env.physics
+        return physics.model.ptr, physics.data.ptr, self._camera
 
     def render(self) -> np.ndarray:
         return self._env.physics.render(self._render_size, self._render_size, camera_id=self._camera)

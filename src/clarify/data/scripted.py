@@ -1,0 +1,280 @@
+"""Metaworld datasets from the scripted expert, shaped like the replay buffer of a learning SAC agent.
+
+LiRE's datasets (NOTES.md) are the first ``quality x 100,000`` steps of each of three 1M-step SAC
+runs, concatenated: 5,000 uniformly random warm-up steps, then an agent that gets better episode by
+episode. This module imitates that without training SAC. A *notional* run is described by its
+progress (env steps since the run began); at each progress the agent has a ``skill`` in [0, 1] that
+follows a learning curve, and one episode's behaviour is the clipped scripted expert action, spoiled
+in three ways that fade as skill grows:
+
+- a constant per-episode action offset (a systematic error: the arm settles next to the target,
+  the grasp misses). This is what makes poor episodes fail; Gaussian noise alone barely does
+  (NOTES.md: even sigma = 1.0 leaves 30-100 % success);
+- per-step Gaussian action noise (the policy's entropy);
+- a per-step share of uniformly random actions.
+
+Episodes run from poor to good within each notional run, as in a replay buffer. ``quality`` sets
+how far into the run the dataset reaches, so a higher quality holds more skilled episodes.
+
+The Metaworld variation of an episode indexes the variations of ``make_env(task, dataset.seed)``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from clarify.data.dataset import OfflineDataset
+from clarify.errors import ClarifyError
+from clarify.tasks import TaskSpec, get_task
+from clarify.tasks.envs import N_VARIATIONS, make_env
+
+N_RUNS = 3
+"""LiRE concatenates the buffers of three SAC seeds."""
+RUN_STEPS = 1_000_000
+"""Length of the SAC runs whose buffers LiRE saved; quality 10 is a whole run."""
+STEPS_PER_QUALITY = 100_000
+"""Quality q keeps the first q x 100,000 steps of each run."""
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """How the notional agent's behaviour depends on its skill (shared by all tasks).
+
+    Each spoiler is interpolated linearly from its value at skill 0 to its value at skill 1.
+    """
+
+    warmup_steps: int = 5_000
+    """SAC's uniformly random warm-up at the start of every run."""
+    curve_steepness: float = 2.0
+    """Exponent k of the learning curve skill(s) = 1 / (1 + (s_half / s)^k); larger = sharper rise."""
+    offset_at_zero_skill: float = 1.0
+    """Half-width of the per-episode uniform action offset of an unskilled agent."""
+    noise_std_at_zero_skill: float = 0.6
+    noise_std_at_full_skill: float = 0.1
+    random_share_at_zero_skill: float = 0.3
+    """Share of steps whose action is replaced by a uniformly random one."""
+    random_share_at_full_skill: float = 0.0
+
+
+@dataclass(frozen=True)
+class TaskCalibration:
+    """Per-task knobs, calibrated so that paper-quality data is mixed (docs/datasets.md)."""
+
+    half_skill_steps: float
+    """Progress (env steps into the notional run) at which skill reaches 0.5: how fast SAC learns."""
+    offset_scale: float = 1.0
+    """Multiplies the offset: tasks that forgive small offsets need larger ones to fail."""
+
+
+SCHEDULE = Schedule()
+
+TASK_CALIBRATION: dict[str, TaskCalibration] = {
+    # paper quality in the comment; s_half is in env steps of the notional 1M-step run.
+    "box-close": TaskCalibration(half_skill_steps=400_000),  # q 9.0
+    "dial-turn": TaskCalibration(half_skill_steps=150_000),  # q 3.5
+    "drawer-open": TaskCalibration(half_skill_steps=45_000),  # q 1.0
+    "handle-pull-side": TaskCalibration(half_skill_steps=110_000),  # q 2.5
+    "hammer": TaskCalibration(half_skill_steps=220_000),  # q 5.0
+    "peg-insert-side": TaskCalibration(half_skill_steps=220_000),  # q 5.0
+    "sweep-into": TaskCalibration(half_skill_steps=70_000, offset_scale=1.5),  # q 1.5
+}
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """Where one episode sits in the notional runs."""
+
+    run: int
+    index: int
+    """Position of the episode within its run (0 = earliest)."""
+    progress: float
+    """Env steps since the run began when the episode starts."""
+
+
+@dataclass(frozen=True)
+class Behaviour:
+    """How one episode's actions are spoiled (all zero for the clean expert)."""
+
+    random_only: bool
+    offset_halfwidth: float
+    noise_std: float
+    random_share: float
+
+
+def skill_at(progress: float, calibration: TaskCalibration, schedule: Schedule = SCHEDULE) -> float:
+    """Learning curve: 0 during warm-up, 0.5 at ``half_skill_steps``, approaching 1 later."""
+    if progress < schedule.warmup_steps:
+        return 0.0
+    return 1.0 / (1.0 + (calibration.half_skill_steps / progress) ** schedule.curve_steepness)
+
+
+def behaviour_at(progress: float, task: str, schedule: Schedule = SCHEDULE) -> Behaviour:
+    calibration = TASK_CALIBRATION[task]
+    unskill = 1.0 - skill_at(progress, calibration, schedule)
+    s = schedule
+    return Behaviour(
+        random_only=progress < s.warmup_steps,
+        offset_halfwidth=calibration.offset_scale * s.offset_at_zero_skill * unskill,
+        noise_std=s.noise_std_at_full_skill + (s.noise_std_at_zero_skill - s.noise_std_at_full_skill) * unskill,
+        random_share=s.random_share_at_full_skill
+        + (s.random_share_at_zero_skill - s.random_share_at_full_skill) * unskill,
+    )
+
+
+def full_size_episodes(quality: float, horizon: int) -> int:
+    """Episodes per run in a full-size dataset: quality x 100,000 steps of ``horizon``-step episodes."""
+    return max(1, round(quality * STEPS_PER_QUALITY / horizon))
+
+
+def plan_episodes(quality: float, horizon: int, episodes: int | None = None) -> list[EpisodePlan]:
+    """Episodes of all runs in dataset order (run 0 poor to good, then run 1, then run 2).
+
+    Each run's episodes sit at the midpoints of evenly spaced quantiles of its first
+    ``quality x 100,000`` steps, so a smaller ``episodes`` draws the same mix of skill levels.
+    """
+    if episodes is None:
+        per_run = [full_size_episodes(quality, horizon)] * N_RUNS
+    else:
+        per_run = [episodes // N_RUNS + (run < episodes % N_RUNS) for run in range(N_RUNS)]
+    span = quality * STEPS_PER_QUALITY
+    return [
+        EpisodePlan(run, index, (index + 0.5) / n * span)
+        for run, n in enumerate(per_run)
+        for index in range(n)
+    ]
+
+
+def episode_rng(seed: int, plan: EpisodePlan) -> np.random.Generator:
+    """The episode's own generator: a function of (seed, run, index) only, so workers don't matter."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(plan.run, plan.index)))
+
+
+def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -> dict[str, np.ndarray]:
+    """Run one episode of the spoiled expert and return its per-step arrays."""
+    rng = episode_rng(seed, plan)
+    horizon, act_dim = spec.horizon, spec.act_dim
+    behaviour = behaviour_at(plan.progress, spec.name)
+    # Draw every random quantity up front, in a fixed order, whatever the behaviour uses.
+    variation = int(rng.integers(N_VARIATIONS))
+    uniform_actions = rng.uniform(-1.0, 1.0, (horizon, act_dim))
+    offset = behaviour.offset_halfwidth * rng.uniform(-1.0, 1.0, act_dim)
+    gaussian = behaviour.noise_std * rng.standard_normal((horizon, act_dim))
+    take_random = behaviour.random_only | (rng.random(horizon) < behaviour.random_share)
+
+    obs, _ = env.reset(options={"variation": variation})
+    qpos0, qvel0 = env.physics_state()
+    out = {
+        "observations": np.empty((horizon, spec.obs_dim), np.float32),
+        "actions": np.empty((horizon, act_dim), np.float32),
+        "rewards": np.empty(horizon, np.float32),
+        "success": np.empty(horizon, bool),
+        "qpos": np.empty((horizon, len(qpos0)), np.float64),
+        "qvel": np.empty((horizon, len(qvel0)), np.float64),
+    }
+    for t in range(horizon):
+        out["qpos"][t], out["qvel"][t] = env.physics_state()
+        out["observations"][t] = obs
+        if take_random[t]:
+            action = uniform_actions[t]
+        else:
+            expert_action = np.clip(expert.get_action(obs.astype(np.float64)), -1.0, 1.0)
+            action = expert_action + offset + gaussian[t]
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        obs, reward, _, truncated, info = env.step(action)
+        out["actions"][t] = action
+        out["rewards"][t] = reward
+        out["success"][t] = info["success"]
+        if truncated and t < horizon - 1:
+            raise RuntimeError(f"{spec.name}: episode truncated after {t + 1} of {horizon} steps")
+    out["variation"] = np.full(horizon, variation, np.int16)
+    return out
+
+
+# One env and one expert per worker process, built by the pool initialiser.
+_worker: dict = {}
+
+
+def _init_worker(task: str, seed: int) -> None:
+    from metaworld.policies import ENV_POLICY_MAP
+
+    spec = get_task(task)
+    _worker.update(spec=spec, seed=seed, env=make_env(spec, seed), expert=ENV_POLICY_MAP[spec.env_id]())
+
+
+def _rollout_in_worker(plan: EpisodePlan) -> dict[str, np.ndarray]:
+    return rollout_episode(_worker["env"], _worker["expert"], _worker["spec"], plan, _worker["seed"])
+
+
+def _check_arguments(spec: TaskSpec, quality: float, episodes: int | None, workers: int) -> None:
+    if spec.suite != "metaworld":
+        raise ClarifyError(f"task {spec.name}: the scripted source covers Metaworld tasks only; use --source sac")
+    max_quality = RUN_STEPS / STEPS_PER_QUALITY
+    if not (np.isfinite(quality) and 0 < quality <= max_quality):
+        raise ClarifyError(f"quality must be in (0, {max_quality:g}] (a run has {RUN_STEPS:,} steps), got {quality}")
+    if episodes is not None and episodes < 1:
+        raise ClarifyError(f"episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ClarifyError(f"workers must be >= 1, got {workers}")
+
+
+def generate_scripted(
+    task: str,
+    quality: float | None = None,
+    episodes: int | None = None,
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+) -> OfflineDataset:
+    """Roll out the spoiled scripted expert for ``task`` (Metaworld only).
+
+    ``quality`` defaults to the task's paper quality; ``episodes`` defaults to the full size,
+    3 x quality x 100,000 / 500 episodes. The result depends on ``seed`` only, not on ``workers``.
+    """
+    spec = get_task(task)
+    quality = spec.paper_quality if quality is None else float(quality)
+    _check_arguments(spec, quality, episodes, workers)
+    plans = plan_episodes(quality, spec.horizon, episodes)
+
+    bar = tqdm(total=len(plans), desc=f"{spec.name} q={quality:g}", unit="ep", disable=not progress)
+    if workers == 1:
+        _init_worker(spec.name, seed)
+        try:
+            results = []
+            for plan in plans:
+                results.append(_rollout_in_worker(plan))
+                bar.update()
+        finally:
+            _worker["env"].close()
+            _worker.clear()
+    else:
+        # forkserver, not fork: MuJoCo/EGL state must not be inherited from the parent.
+        context = multiprocessing.get_context("forkserver")
+        with context.Pool(min(workers, len(plans)), initializer=_init_worker, initargs=(spec.name, seed)) as pool:
+            results = []
+            for result in pool.imap(_rollout_in_worker, plans):
+                results.append(result)
+                bar.update()
+    bar.close()
+
+    arrays = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
+    timeouts = np.zeros(len(arrays["rewards"]), bool)
+    timeouts[spec.horizon - 1 :: spec.horizon] = True
+    return OfflineDataset(
+        task=spec.name,
+        observations=arrays["observations"],
+        actions=arrays["actions"],
+        rewards=arrays["rewards"],
+        terminals=np.zeros_like(timeouts),
+        timeouts=timeouts,
+        success=arrays["success"],
+        source="scripted",
+        quality=quality,
+        seed=int(seed),
+        qpos=arrays["qpos"],
+        qvel=arrays["qvel"],
+        variation=arrays["variation"],
+    )

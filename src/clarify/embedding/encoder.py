@@ -1,0 +1,329 @@
+"""CLARIFY's trajectory encoder z = f_phi(sigma) and action decoder a_hat = pi_phi'(s, z) (Section 4.3).
+
+The paper follows HIM's Bi-directional Decision Transformer (Appendix C): a BERT-like encoder
+(bidirectional attention, no causal mask) turns a whole segment into one embedding, and a GPT-like
+decoder (causal attention) reconstructs the segment's actions from that embedding and the states
+(Eq. recon). Unlike the reference code (NOTES.md, "Encoder mistakes") the encoder sees every
+(state, action) pair of the segment and pools over all of its tokens, so z is a function of the
+whole segment.
+
+Architecture, both halves pre-LayerNorm transformers of width ``hidden_dim``:
+
+- encoder token t: ``Linear([s_t, a_t]) + time_embedding(timestep_t)``; bidirectional blocks;
+  final LayerNorm; mean over the segment's tokens; ``Linear -> z`` (``embedding_dim``).
+- decoder tokens: ``[Linear(z), Linear(s_0) + time(t_0), ..., Linear(s_{H-1}) + time(t_{H-1})]``;
+  causal blocks; the action a_t is read from the output at s_t's position (it sees z and s_0..s_t);
+  ``LayerNorm -> Linear -> tanh``.
+
+Dropout (embedding, attention probabilities, both residual branches, as in GPT-2/BERT) draws its
+masks from an explicit ``torch.Generator`` passed to ``forward``, never from the global RNG.
+Speed (see ``benchmarks/encoder_throughput.py``): one fused QKV projection per block, attention as
+``baddbmm -> softmax -> bmm`` with a cheap 16-bit-integer dropout mask in training and
+``scaled_dot_product_attention`` (fused kernel) when no dropout is active, and callers pack every
+segment of a step into one batch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clarify.errors import ClarifyError
+
+
+@dataclass
+class EncoderConfig:
+    """Embedding-training settings; defaults are the paper's Table 10 (CLARIFY row) unless noted."""
+
+    embedding_dim: int = 16
+    """Dimension of the segment embedding z."""
+    hidden_dim: int = 128
+    """Transformer width (HIM's BDT value; the paper does not list it)."""
+    n_layers: int = 4
+    """Transformer blocks in the encoder, and again in the decoder."""
+    n_heads: int = 4
+    """Attention heads per block."""
+    ffn_multiplier: int = 4
+    """Feed-forward width as a multiple of ``hidden_dim`` (GPT-2/BERT's 4)."""
+    segment_length: int = 50
+    """Context length H: steps per segment."""
+    max_timestep: int = 1000
+    """Size of the learned timestep table; episodes longer than this are rejected."""
+    dropout: float = 0.1
+    """Dropout on token embeddings, attention probabilities and residual branches."""
+    activation: str = "relu"
+    """Feed-forward activation: "relu" (paper) or "gelu"."""
+    lr: float = 1e-4
+    """AdamW learning rate (not in CLARIFY's table: HIM's and OPPO's value, Table 10's OPPO row)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    grad_clip: float = 0.25
+    """Max global gradient norm."""
+    batch_size: int = 256
+    """Labelled queries per step (both segments embedded; drawn with replacement from D_p)."""
+    recon_batch_size: int = 256
+    """Random dataset segments per step for L_recon and L_norm (tau ~ D in Eq. recon)."""
+    lambda_amb: float = 0.1
+    """Weight of L_amb (Eq. loss_dist)."""
+    lambda_quad: float = 1.0
+    """Weight of L_quad (Eq. loss_quad)."""
+    lambda_norm: float = 0.1
+    """Weight of L_norm."""
+    use_amb_loss: bool = True
+    """Ablation switch for L_amb (paper Table 6)."""
+    use_quad_loss: bool = True
+    """Ablation switch for L_quad (paper Table 6)."""
+    n_init_steps: int = 20000
+    """n_init: encoder steps after the first (random) query batch."""
+    n_emb_steps: int = 2000
+    """n_emb: encoder steps after every later round."""
+    state_norm_eps: float = 1e-3
+    """Added to the dataset state std before dividing (as in the reference IQL)."""
+    bf16: str = "off"
+    """bf16 autocast for matmuls: "off", "on", or "auto" (only on CPUs with AMX-BF16; CUDA: never)."""
+
+    @property
+    def ffn_dim(self) -> int:
+        return self.ffn_multiplier * self.hidden_dim
+
+    def validate(self) -> "EncoderConfig":
+        if self.hidden_dim % self.n_heads:
+            raise ClarifyError(f"encoder: hidden_dim {self.hidden_dim} is not divisible by n_heads {self.n_heads}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ClarifyError(f"encoder: dropout must be in [0, 1), got {self.dropout}")
+        if self.activation not in _ACTIVATIONS:
+            raise ClarifyError(f"encoder: activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if self.bf16 not in ("off", "on", "auto"):
+            raise ClarifyError(f"encoder: bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+        if self.batch_size < 1 or self.recon_batch_size < 0:
+            raise ClarifyError("encoder: batch_size must be >= 1 and recon_batch_size >= 0")
+        return self
+
+    @classmethod
+    def for_profile(cls, profile: str, **overrides) -> "EncoderConfig":
+        """The paper config with a named profile's overrides (DESIGN.md: profiles are overrides)."""
+        if profile not in ENCODER_PROFILES:
+            raise ClarifyError(f"encoder: unknown profile {profile!r}; choose from {sorted(ENCODER_PROFILES)}")
+        unknown = set(overrides) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ClarifyError(f"encoder: unknown config field(s) {sorted(unknown)}")
+        return replace(cls(), **{**ENCODER_PROFILES[profile], **overrides}).validate()
+
+
+ENCODER_PROFILES: dict[str, dict] = {
+    "paper": {},
+    # ~6-7 steps/s on 2 shared CPU cores (benchmarks/encoder_throughput.py): 600 + 10 x 100 steps
+    # of the fast run profile fit in ~3-4 CPU minutes.
+    "fast": {
+        "hidden_dim": 64,
+        "n_layers": 2,
+        "n_heads": 2,
+        "batch_size": 64,
+        "recon_batch_size": 64,
+        "n_init_steps": 600,
+        "n_emb_steps": 100,
+    },
+    # For tests and smoke runs: seconds, not minutes; learns little.
+    "smoke": {
+        "hidden_dim": 32,
+        "n_layers": 1,
+        "n_heads": 2,
+        "batch_size": 32,
+        "recon_batch_size": 32,
+        "n_init_steps": 50,
+        "n_emb_steps": 10,
+    },
+}
+
+_ACTIVATIONS = {"relu": F.relu, "gelu": F.gelu}
+
+
+# ----------------------------------------------------------------------------------------------
+# Dropout with an explicit generator
+
+
+def dropout_scale_mask(
+    shape: tuple[int, ...], p: float, generator: torch.Generator | None, device, dtype
+) -> torch.Tensor:
+    """Inverted-dropout multiplier (0 or 1/(1-p)) of ``shape``, drawn from ``generator``.
+
+    Each element uses 16 random bits (four per int64 draw), about 6x faster on CPU than
+    ``bernoulli_``; the drop probability is rounded to a multiple of 2**-16 (0.1 -> 0.100006).
+    """
+    numel = math.prod(shape)
+    words = torch.randint(
+        -(2**63), 2**63 - 1, ((numel + 3) // 4,), dtype=torch.int64, device=device, generator=generator
+    )
+    bits = words.view(torch.int16)[:numel].view(shape)
+    drop_count = round(p * 65536)
+    keep = bits >= drop_count - 32768
+    return keep.to(dtype).mul_(65536.0 / (65536 - drop_count))
+
+
+def dropout(x: torch.Tensor, p: float, training: bool, generator: torch.Generator | None) -> torch.Tensor:
+    if not training or p == 0.0:
+        return x
+    return x * dropout_scale_mask(tuple(x.shape), p, generator, x.device, x.dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# Transformer
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LayerNorm block: x + Drop(Attn(LN(x))), then x + Drop(FFN(LN(x)))."""
+
+    def __init__(self, config: EncoderConfig, causal: bool):
+        super().__init__()
+        width = config.hidden_dim
+        self.n_heads = config.n_heads
+        self.head_dim = width // config.n_heads
+        self.causal = causal
+        self.p = config.dropout
+        self.act = _ACTIVATIONS[config.activation]
+        self.ln_attn = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.attn_out = nn.Linear(width, width)
+        self.ln_ffn = nn.LayerNorm(width)
+        self.ffn_in = nn.Linear(width, config.ffn_dim)
+        self.ffn_out = nn.Linear(config.ffn_dim, width)
+
+    def attention(self, x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        n, t, width = x.shape
+        # (n, t, 3 * width) -> three (n, heads, t, head_dim) views of one projection
+        q, k, v = self.qkv(x).view(n, t, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        if self.training and self.p > 0.0:
+            # Attention dropout with our own generator: SDPA's fused dropout would use the global RNG.
+            q, k, v = (y.reshape(n * self.n_heads, t, self.head_dim) for y in (q, k, v))
+            scores = torch.baddbmm(
+                _attention_bias(t, self.causal, x),
+                q,
+                k.transpose(1, 2),
+                beta=1.0 if self.causal else 0.0,
+                alpha=self.head_dim**-0.5,
+            )
+            probs = torch.softmax(scores, dim=-1)
+            probs = probs * dropout_scale_mask(tuple(probs.shape), self.p, generator, x.device, probs.dtype)
+            out = torch.bmm(probs, v).view(n, self.n_heads, t, self.head_dim)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal)
+        return self.attn_out(out.transpose(1, 2).reshape(n, t, width))
+
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        x = x + dropout(self.attention(self.ln_attn(x), generator), self.p, self.training, generator)
+        hidden = self.ffn_out(self.act(self.ffn_in(self.ln_ffn(x))))
+        return x + dropout(hidden, self.p, self.training, generator)
+
+
+def _attention_bias(t: int, causal: bool, like: torch.Tensor) -> torch.Tensor:
+    """Additive attention bias broadcast over batch x heads: -inf above the diagonal if causal
+    (ignored, via ``beta=0``, when not)."""
+    if not causal:
+        return like.new_empty(1, 1, 1).expand(1, t, t)
+    return torch.full((t, t), float("-inf"), device=like.device, dtype=like.dtype).triu_(1).unsqueeze(0)
+
+
+class TrajectoryEncoder(nn.Module):
+    """BERT-like f_phi: a segment's (state, action, timestep) tokens -> one embedding z."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: EncoderConfig):
+        super().__init__()
+        self.p = config.dropout
+        self.token = nn.Linear(obs_dim + act_dim, config.hidden_dim)
+        self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
+        self.blocks = nn.ModuleList(TransformerBlock(config, causal=False) for _ in range(config.n_layers))
+        self.ln_final = nn.LayerNorm(config.hidden_dim)
+        self.to_z = nn.Linear(config.hidden_dim, config.embedding_dim)
+
+    def forward(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """``states (n, H, obs)``, ``actions (n, H, act)``, ``timesteps (n, H)`` int64 -> ``z (n, emb)``."""
+        x = self.token(torch.cat([states, actions], dim=-1)) + self.time(timesteps)
+        x = dropout(x, self.p, self.training, generator)
+        for block in self.blocks:
+            x = block(x, generator)
+        return self.to_z(self.ln_final(x).mean(dim=1))
+
+
+class ActionDecoder(nn.Module):
+    """GPT-like pi_phi': (z, s_0..s_t) -> a_t with causal attention, tanh output."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: EncoderConfig):
+        super().__init__()
+        self.p = config.dropout
+        self.z_token = nn.Linear(config.embedding_dim, config.hidden_dim)
+        self.state_token = nn.Linear(obs_dim, config.hidden_dim)
+        self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
+        self.blocks = nn.ModuleList(TransformerBlock(config, causal=True) for _ in range(config.n_layers))
+        self.ln_final = nn.LayerNorm(config.hidden_dim)
+        self.to_action = nn.Linear(config.hidden_dim, act_dim)
+
+    def forward(
+        self,
+        z: torch.Tensor,
+        states: torch.Tensor,
+        timesteps: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """``z (n, emb)``, ``states (n, H, obs)``, ``timesteps (n, H)`` -> predicted actions ``(n, H, act)``."""
+        state_tokens = self.state_token(states) + self.time(timesteps)
+        x = torch.cat([self.z_token(z).unsqueeze(1), state_tokens], dim=1)
+        x = dropout(x, self.p, self.training, generator)
+        for block in self.blocks:
+            x = block(x, generator)
+        return torch.tanh(self.to_action(self.ln_final(x[:, 1:])))
+
+
+class EncoderDecoder(nn.Module):
+    """The BDT pair trained by ``EncoderTrainer``: ``encoder`` (f_phi) and ``decoder`` (pi_phi').
+
+    Parameters are drawn from ``generator`` (GPT-2/BERT init); the global RNG is never touched:
+    the modules are built on the meta device, then materialised and initialised explicitly.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: EncoderConfig,
+        generator: torch.Generator | None = None,
+        device: str | torch.device = "cpu",
+    ):
+        super().__init__()
+        config.validate()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        with torch.device("meta"):
+            self.encoder = TrajectoryEncoder(obs_dim, act_dim, config)
+            self.decoder = ActionDecoder(obs_dim, act_dim, config)
+        self.to_empty(device=device)
+        if generator is None:
+            generator = torch.Generator(device=device).manual_seed(0)
+        for module in self.modules():
+            _init_weights(module, generator)
+
+    def encode(self, states, actions, timesteps, generator=None) -> torch.Tensor:
+        return self.encoder(states, actions, timesteps, generator)
+
+    def decode(self, z, states, timesteps, generator=None) -> torch.Tensor:
+        return self.decoder(z, states, timesteps, generator)
+
+
+@torch.no_grad()
+def _init_weights(module: nn.Module, generator: torch.Generator) -> None:
+    """GPT-2/BERT initialisation: N(0, 0.02) weights, zero biases, unit LayerNorms."""
+    if isinstance(module, (nn.Linear, nn.Embedding)):
+        module.weight.normal_(0.0, 0.02, generator=generator)
+        if getattr(module, "bias", None) is not None:
+            module.bias.zero_()
+    elif isinstance(module, nn.LayerNorm):
+        module.weight.fill_(1.0)
+        module.bias.zero_()

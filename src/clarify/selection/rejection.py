@@ -1,0 +1,154 @@
+"""CLARIFY's query selection (Section 4.3): rejection sampling on embedding distance, then disagreement.
+
+From the labelled buffer we estimate, per distance bin, the share of clear answers rho_clr(d)
+(and rho_amb = 1 - rho_clr). rho_1 ∝ max(0, rho_clr - rho_amb), rho_2 ∝ rho_clr / rho_amb and
+rho = (rho_1 + rho_2) / 2. A fresh candidate at distance d is accepted with probability
+rho(d) / max rho, so accepted distances follow q = p · rho (p: the pool's own distance density).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from clarify.feedback.queries import NO_COP, sample_queries
+from clarify.selection.base import SelectionConfig, SelectionContext, SelectionResult, top_by_disagreement
+
+PSEUDO_COUNT = 1.0
+"""Additive smoothing of the per-bin clear share, so rho_clr / rho_amb stays finite."""
+
+
+@dataclass
+class ClarityDensity:
+    """Per-bin estimate of how often queries at an embedding distance get a clear answer."""
+
+    edges: np.ndarray
+    clear_counts: np.ndarray
+    no_cop_counts: np.ndarray
+    clear_share: np.ndarray
+    """rho_clr per bin (smoothed; empty bins copy their nearest non-empty neighbour)."""
+    rho: np.ndarray
+    """The acceptance density rho per bin (integrates to 1 over the distance axis)."""
+    mode: str
+    """How rho was obtained: ``paper`` or a named fallback for a degenerate buffer."""
+
+    def bin_of(self, distances: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self.edges, distances, side="right") - 1, 0, len(self.rho) - 1)
+
+    def acceptance(self, distances: np.ndarray) -> np.ndarray:
+        """Acceptance probability rho(d) / max rho for each distance."""
+        peak = self.rho.max()
+        return self.rho[self.bin_of(distances)] / peak if peak > 0 else np.ones(len(distances))
+
+    def to_dict(self) -> dict:
+        return {
+            "edges": self.edges.tolist(),
+            "clear_counts": self.clear_counts.tolist(),
+            "no_cop_counts": self.no_cop_counts.tolist(),
+            "clear_share": self.clear_share.tolist(),
+            "rho": self.rho.tolist(),
+            "mode": self.mode,
+        }
+
+
+def estimate_clarity_density(
+    labelled_distances: np.ndarray, is_clear: np.ndarray, max_distance: float, n_bins: int
+) -> ClarityDensity:
+    """Histogram labelled distances into ``n_bins`` equal bins on ``[0, max_distance]`` and build rho."""
+    edges = np.linspace(0.0, max(float(max_distance), 1e-12), n_bins + 1)
+    edges[-1] = np.inf  # anything beyond the last edge falls in the last bin
+    clear_counts = np.histogram(labelled_distances[is_clear], bins=edges)[0].astype(np.float64)
+    no_cop_counts = np.histogram(labelled_distances[~is_clear], bins=edges)[0].astype(np.float64)
+    width = np.diff(edges[:-1]).mean() if n_bins > 1 else 1.0
+    total = clear_counts + no_cop_counts
+    share = (clear_counts + PSEUDO_COUNT) / (total + 2 * PSEUDO_COUNT)
+    filled = np.flatnonzero(total > 0)
+    if len(filled):
+        nearest = filled[np.abs(np.arange(n_bins)[:, None] - filled[None, :]).argmin(axis=1)]
+        share = np.where(total > 0, share, share[nearest])
+
+    if clear_counts.sum() == 0 or no_cop_counts.sum() == 0:
+        # Without both kinds of answer there is nothing to contrast: accept every candidate.
+        rho = np.full(n_bins, 1.0 / (n_bins * width))
+        mode = "no_ambiguous_labels" if no_cop_counts.sum() == 0 else "no_clear_labels"
+        return ClarityDensity(edges, clear_counts, no_cop_counts, share, rho, mode)
+
+    def normalised(values: np.ndarray) -> np.ndarray | None:
+        mass = values.sum() * width
+        return values / mass if mass > 0 else None
+
+    rho_1 = normalised(np.maximum(0.0, share - (1.0 - share)))
+    rho_2 = normalised(share / (1.0 - share))
+    if rho_1 is None:  # rho_clr <= rho_amb everywhere: only the ratio term carries information
+        return ClarityDensity(edges, clear_counts, no_cop_counts, share, rho_2, "ratio_only")
+    return ClarityDensity(edges, clear_counts, no_cop_counts, share, 0.5 * (rho_1 + rho_2), "paper")
+
+
+def embedding_distances(context: SelectionContext, queries: np.ndarray) -> np.ndarray:
+    """L2 distance between the embeddings of each query's two segments."""
+    if context.embed is None:
+        raise ValueError("embedding-based selection needs an encoder")
+    z = context.embed(queries.reshape(-1)).reshape(len(queries), 2, -1)
+    return np.linalg.norm(z[:, 0] - z[:, 1], axis=-1)
+
+
+class RejectionSelector:
+    """CLARIFY: rejection-sample a fresh pool by rho(d), then keep the M with the largest disagreement."""
+
+    name = "rejection"
+
+    def __init__(self, config: SelectionConfig):
+        self.config = config
+
+    def select(self, context: SelectionContext, rng: np.random.Generator, m: int) -> SelectionResult:
+        pool = sample_queries(context.segments, rng, m * self.config.candidates_per_query)
+        pool_distances = embedding_distances(context, pool)
+        density = self._density(context, pool_distances)
+        accepted = rng.random(len(pool)) < density.acceptance(pool_distances)
+
+        chosen = np.flatnonzero(accepted)[top_by_disagreement(context, pool[accepted], m)]
+        topped_up = max(0, m - len(chosen))
+        if topped_up:
+            rejected = np.flatnonzero(~accepted)
+            chosen = np.concatenate([chosen, rejected[top_by_disagreement(context, pool[rejected], topped_up)]])
+        return SelectionResult(
+            pool[chosen],
+            {
+                "pool_size": len(pool),
+                "accepted_share": float(accepted.mean()),
+                "topped_up": int(topped_up),
+                "selected_mean_distance": float(pool_distances[chosen].mean()),
+                "pool_mean_distance": float(pool_distances.mean()),
+                "density": density.to_dict(),
+            },
+        )
+
+    def _density(self, context: SelectionContext, pool_distances: np.ndarray) -> ClarityDensity:
+        labelled = embedding_distances(context, context.buffer.queries)
+        is_clear = context.buffer.label != NO_COP
+        top = max(float(pool_distances.max(initial=0.0)), float(labelled.max(initial=0.0)))
+        return estimate_clarity_density(labelled, is_clear, top, self.config.n_bins)
+
+
+class DensitySelector(RejectionSelector):
+    """Ablation of Table 5: the M pool queries with the highest clear share rho_clr(d)."""
+
+    name = "density"
+
+    def select(self, context: SelectionContext, rng: np.random.Generator, m: int) -> SelectionResult:
+        pool = sample_queries(context.segments, rng, m * self.config.candidates_per_query)
+        pool_distances = embedding_distances(context, pool)
+        density = self._density(context, pool_distances)
+        clear_share = density.clear_share[density.bin_of(pool_distances)]
+        # Highest rho_clr first; ties (same bin) broken by a random permutation for diversity.
+        chosen = np.lexsort((rng.permutation(len(pool)), -clear_share))[:m]
+        return SelectionResult(
+            pool[chosen],
+            {
+                "pool_size": len(pool),
+                "selected_mean_distance": float(pool_distances[chosen].mean()),
+                "pool_mean_distance": float(pool_distances.mean()),
+                "density": density.to_dict(),
+            },
+        )

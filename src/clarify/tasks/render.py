@@ -1,0 +1,58 @@
+"""Offscreen rendering of stored segments (MuJoCo with EGL works on CPU)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from clarify.errors import ClarifyError
+from clarify.tasks.envs import make_env
+from clarify.tasks.registry import TaskSpec, get_task
+
+
+def render_states(
+    task: str | TaskSpec,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    variation: int | None = None,
+    size: int = 128,
+) -> np.ndarray:
+    """Frames ``(T, size, size, 3)`` uint8, correctly oriented, for a sequence of simulator states."""
+    spec = get_task(task) if isinstance(task, str) else task
+    qpos, qvel = np.atleast_2d(qpos), np.atleast_2d(qvel)
+    if len(qpos) != len(qvel):
+        raise ClarifyError(f"render: {len(qpos)} qpos rows but {len(qvel)} qvel rows")
+    env = make_env(spec, seed=0, render_size=size)
+    try:
+        options = {"variation": int(variation)} if variation is not None and spec.suite == "metaworld" else None
+        env.reset(seed=0, options=options)
+        frames = np.empty((len(qpos), size, size, 3), np.uint8)
+        for t in range(len(qpos)):
+            env.set_physics_state(qpos[t], qvel[t])
+            frames[t] = env.render()
+        return frames
+    finally:
+        env.close()
+
+
+def render_actions(
+    task: str | TaskSpec,
+    actions: np.ndarray,
+    seed: int = 0,
+    variation: int | None = None,
+    size: int = 128,
+    first_frame: int = 0,
+) -> np.ndarray:
+    """Frames of replaying ``actions`` from a seeded reset; frames before ``first_frame`` are skipped."""
+    spec = get_task(task) if isinstance(task, str) else task
+    env = make_env(spec, seed=seed, render_size=size)
+    try:
+        options = {"variation": int(variation)} if variation is not None and spec.suite == "metaworld" else None
+        env.reset(seed=seed, options=options)
+        frames = []
+        for t, action in enumerate(actions):
+            if t >= first_frame:
+                frames.append(env.render())
+            env.step(action)
+        return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
+    finally:
+        env.close()

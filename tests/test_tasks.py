@@ -1,0 +1,95 @@
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from clarify.cli import main
+from clarify.errors import ClarifyError
+from clarify.tasks import TASKS, get_task
+from clarify.tasks.envs import make_env
+
+PAPER_QUALITY = {  # the paper's Table 7 (CLARIFY column)
+    "box-close": 9.0, "dial-turn": 3.5, "drawer-open": 1.0, "hammer": 5.0, "handle-pull-side": 2.5,
+    "peg-insert-side": 5.0, "sweep-into": 1.5, "cheetah-run": 6.0, "walker-walk": 1.0,
+}
+
+
+def test_registry_matches_paper_tables():
+    assert set(TASKS) == set(PAPER_QUALITY)
+    for name, spec in TASKS.items():
+        assert spec.paper_quality == PAPER_QUALITY[name]
+        assert spec.paper_feedback == {"cheetah-run": 500, "walker-walk": 200}.get(name, 1000)
+        assert spec.metric == ("return" if spec.suite == "dmc" else "success_rate")
+    assert get_task("dial-turn-v3") is TASKS["dial-turn"]
+    with pytest.raises(ClarifyError, match="unknown task"):
+        get_task("reach")
+
+
+def test_tasks_json(capsys):
+    assert main(["tasks", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    rows = {r["name"]: r for r in payload["tasks"]}
+    assert rows["walker-walk"]["obs_dim"] == 24 and rows["walker-walk"]["horizon"] == 1000
+    assert set(rows["dial-turn"]) >= {"name", "suite", "env_id", "obs_dim", "act_dim", "horizon", "metric",
+                                      "paper_quality", "paper_feedback"}
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_env_dims_and_seeding(name):
+    spec = get_task(name)
+    env = make_env(name, seed=3)
+    try:
+        obs, _ = env.reset(seed=11)
+        assert obs.shape == (spec.obs_dim,) and obs.dtype == np.float32
+        again, _ = env.reset(seed=11)
+        np.testing.assert_array_equal(obs, again)
+        action = np.full(spec.act_dim, 0.3, np.float32)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        assert np.isfinite(reward) and not terminated and not truncated
+        assert ("success" in info) == (spec.suite == "metaworld")
+    finally:
+        env.close()
+
+
+def test_metaworld_goal_observable_and_variations_differ():
+    env = make_env("dial-turn", seed=0)
+    goals = {tuple(env.reset(options={"variation": k})[0][-3:].round(4)) for k in range(5)}
+    env.close()
+    assert len(goals) > 1  # the goal is in the observation and differs across variations
+
+
+def _expected_row(model, data, camera, body_name, size):
+    """Where a body should appear (row) in an upright image: world-up must point image-up."""
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
+    point = data.xpos[body]
+    rot = data.cam_xmat[camera].reshape(3, 3)
+    local = rot.T @ (point - data.cam_xpos[camera])
+    focal = (size / 2) / np.tan(np.deg2rad(model.cam_fovy[camera]) / 2)
+    row = size / 2 - focal * local[1] / -local[2]
+    camera_up_points_down = rot[2, 1] < 0  # camera y axis in world z
+    return (size - row if camera_up_points_down else row), body
+
+
+@pytest.mark.parametrize("name,body", [("dial-turn", "right_l4"), ("hammer", "right_l4"), ("walker-walk", "torso")])
+def test_rendered_frame_is_not_blank_and_upright(name, body):
+    size = 96
+    env = make_env(name, seed=0, render_size=size)
+    try:
+        env.reset(seed=0)
+        frame = env.render()
+        assert frame.shape == (size, size, 3) and frame.dtype == np.uint8
+        assert frame.std() > 10  # not blank
+        model, data, camera = env.mujoco()
+        expected, body_id = _expected_row(model, data, camera, body, size)
+        geoms = np.flatnonzero(model.geom_bodyid == body_id)
+        model.geom_rgba[geoms] = [0.0, 1.0, 0.0, 1.0]
+        model.geom_matid[geoms] = -1  # a material would override the colour
+        marked = env.render().astype(int)
+    finally:
+        env.close()
+    green = (marked[..., 1] > 120) & (marked[..., 0] < 90) & (marked[..., 2] < 90)
+    assert green.sum() > 5, "marked body not visible"
+    observed = np.argwhere(green)[:, 0].mean()
+    assert abs(observed - expected) < size / 5, (observed, expected)
+    assert abs(observed - (size - expected)) > abs(observed - expected)
