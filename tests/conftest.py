@@ -1,0 +1,31 @@
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from clarify.data.dataset import OfflineDataset  # noqa: E402
+
+
+def synthetic_dataset(task="dial-turn", episodes=4, length=500, seed=0, obs_dim=39, act_dim=4, rewards=None):
+    """A small valid dataset with random states and a reward that grows along each episode's index."""
+    rng = np.random.default_rng(seed)
+    n = episodes * length
+    obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32)
+    if rewards is None:
+        rewards = (np.repeat(np.arange(episodes), length) + rng.uniform(0, 1, n)).astype(np.float32)
+    timeouts = np.zeros(n, bool)
+    timeouts[length - 1 :: length] = True
+    success = np.zeros(n, bool)
+    success[-length // 2 :] = True
+    return OfflineDataset(
+        task=task, observations=obs, actions=act, rewards=np.asarray(rewards, np.float32),
+        terminals=np.zeros(n, bool), timeouts=timeouts, success=success, source="synthetic", quality=1.0, seed=seed,
+    )
+
+
+@pytest.fixture
+def tiny_dataset():
+    return synthetic_dataset()
