@@ -23,7 +23,7 @@ from clarify.feedback.buffer import PreferenceBuffer
 from clarify.feedback.queries import NO_COP, sample_queries
 from clarify.feedback.teacher import ScriptedTeacher, Teacher
 from clarify.methods import Method, get_method
-from clarify.policy.evaluate import evaluate_policy
+from clarify.policy.evaluate import PolicyEvaluator
 from clarify.policy.iql import train_iql
 from clarify.reward.ensemble import RewardTrainer
 from clarify.runs import RunDir, write_json
@@ -234,7 +234,7 @@ class Run:
 
             encoder_losses = {}
             if self.encoder is not None:
-                steps = cfg.encoder_init_steps if round_index == 0 else cfg.encoder_round_steps
+                steps = cfg.encoder.n_init_steps if round_index == 0 else cfg.encoder.n_emb_steps
                 encoder_losses = self.encoder.train(self.buffer, steps)
             reward_stats = self.reward.train(self.buffer)
             quality = reward_quality(self.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
@@ -265,29 +265,28 @@ class Run:
 
     def learn_policy(self, rewards: np.ndarray) -> dict:
         cfg, spec = self.config, self.spec
-        eval_seed = cfg.seed + 10_000
-
-        def evaluate(act, step):
-            return evaluate_policy(spec.name, act, episodes=cfg.iql.eval_episodes, seed=eval_seed + step)["score"]
 
         def on_eval(step, score, losses):
             self.dir.log("eval", step=step, score=score, **{f"iql_{k}": v for k, v in losses.items()})
             self._scalar(f"policy/{spec.metric}", score, step)
 
-        result = train_iql(
-            self.view.observations,
-            self.view.actions,
-            rewards,
-            self.view.next_observations,
-            self.view.terminals,
-            cfg.iql,
-            device=cfg.device,
-            seed=cfg.seed,
-            evaluate=evaluate,
-            on_eval=on_eval,
-            progress=self.progress,
-        )
-        torch.save(result.state_dict(), self.dir.checkpoints / "policy.pt")
+        # Every evaluation plays the same seeded episodes; a Metaworld episode may stop at its
+        # first success (the success rate is unchanged).
+        with PolicyEvaluator(spec, cfg.iql.eval_episodes, seed=cfg.seed + 10_000, stop_on_success=True) as evaluate:
+            result = train_iql(
+                self.view.observations,
+                self.view.actions,
+                rewards,
+                self.view.next_observations,
+                self.view.terminals,
+                cfg.iql,
+                device=cfg.device,
+                seed=cfg.seed,
+                evaluate=evaluate,
+                on_eval=on_eval,
+                progress=self.progress,
+            )
+        torch.save(result.policy.state_dict(), self.dir.checkpoints / "policy.pt")
         curve = [[int(s), float(v)] for s, v in result.curve]
         last5 = [v for _, v in curve[-5:]]
         return {"metric": spec.metric, "last5_mean": float(np.mean(last5)) if last5 else None, "curve": curve}

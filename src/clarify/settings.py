@@ -33,10 +33,6 @@ class RunConfig:
     """M: queries per round; the first round is uniform (Algorithm 1)."""
     segment_length: int = 50
     """H: steps per segment."""
-    encoder_init_steps: int = 20000
-    """n_init: encoder steps after the first round (CLARIFY only)."""
-    encoder_round_steps: int = 2000
-    """n_emb: encoder steps after each later round (CLARIFY only)."""
     heldout_pairs: int = 1000
     """Held-out pairs the teacher would not skip, for pair_accuracy."""
     heldout_segments: int = 1000
@@ -55,22 +51,20 @@ PROFILES: dict[str, dict] = {
     # A CPU run of minutes that still shows the methods apart (see README for measured times).
     "fast": {
         "feedback": 500,
-        "encoder_init_steps": 1000,
-        "encoder_round_steps": 150,
         "reward": {"epochs": 20},
-        "encoder": {},
-        "iql": {"updates": 20000, "eval_every": 5000, "eval_episodes": 10},
+        "encoder": {"hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 64, "recon_batch_size": 64,
+                    "n_init_steps": 600, "n_emb_steps": 100},
+        "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10},
     },
     # Seconds, for tests.
     "smoke": {
         "feedback": 100,
         "heldout_pairs": 200,
         "heldout_segments": 200,
-        "encoder_init_steps": 10,
-        "encoder_round_steps": 5,
         "reward": {"epochs": 2, "hidden_dim": 32},
-        "encoder": {},
-        "iql": {"updates": 200, "eval_every": 100, "eval_episodes": 2},
+        "encoder": {"hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
+                    "n_init_steps": 10, "n_emb_steps": 5},
+        "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32},
     },
 }
 
@@ -80,7 +74,9 @@ def resolve(profile: str = "paper", overrides: dict | None = None) -> RunConfig:
     if profile not in PROFILES:
         raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     config = apply_overrides(RunConfig(), PROFILES[profile], f"profile {profile}")
-    return apply_overrides(config, overrides or {}, "option")
+    config = apply_overrides(config, overrides or {}, "option")
+    # The encoder's context is the segment: one length, set in one place.
+    return dataclasses.replace(config, encoder=dataclasses.replace(config.encoder, segment_length=config.segment_length))
 
 
 def from_dict(payload: dict) -> RunConfig:

@@ -1,0 +1,137 @@
+"""End to end: the run-directory contract, resume, and bad inputs (smoke profile)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from clarify.cli import main
+from clarify.data import SegmentIndex, save_dataset
+from clarify.feedback import ScriptedTeacher, TeacherConfig
+from clarify.pipeline import Run
+from clarify.runs import RunDir
+from clarify.settings import resolve
+
+from conftest import synthetic_dataset
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def dataset_path(tmp_path_factory):
+    ds = synthetic_dataset(episodes=6, length=500, seed=4)
+    return save_dataset(ds, tmp_path_factory.mktemp("data") / "dial.h5"), ds
+
+
+def _train(args, capsys=None):
+    return main(["train", "--profile", "smoke", *args])
+
+
+def test_run_contract_and_rerun_does_nothing(dataset_path, tmp_path, capsys):
+    path, ds = dataset_path
+    out = tmp_path / "run"
+    assert _train(["--task", "dial-turn", "--method", "oprl", "--dataset", str(path), "--out", str(out)]) == 0
+    run = RunDir(out)
+    for f in (run.config, run.metrics, run.labels, run.summary):
+        assert f.is_file(), f
+    assert run.checkpoints.is_dir() and run.figures.is_dir()
+    assert list(run.tensorboard.glob("events.*"))
+    summary = run.read_summary()
+    assert summary["labels"]["total"] == 100 == summary["labels"]["clear"] + summary["labels"]["no_cop"]
+    assert summary["policy"]["metric"] == "success_rate" and len(summary["policy"]["curve"]) == 2
+    assert 0 <= summary["reward"]["pair_accuracy"] <= 1
+    with np.load(run.labels) as f:
+        labels = {k: f[k] for k in f.files}
+    assert labels["start0"].dtype == np.int64 and labels["label"].dtype == np.int8
+    assert set(np.unique(labels["round"])) == {0, 1}
+    # The stored labels are the scripted teacher's answers on those segments.
+    index = SegmentIndex.of(ds, 50)
+    teacher = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=0.5))
+    queries = np.stack([labels["start0"], labels["start1"]], 1)
+    np.testing.assert_array_equal(teacher.label(queries), labels["label"])
+    assert json.loads(run.config.read_text())["teacher"]["skip_rate"] == 0.5
+
+    before = (run.summary.stat().st_mtime_ns, run.metrics.read_text())
+    capsys.readouterr()
+    assert _train(["--task", "dial-turn", "--method", "oprl", "--dataset", str(path), "--out", str(out)]) == 0
+    assert "already finished" in capsys.readouterr().out
+    assert (run.summary.stat().st_mtime_ns, run.metrics.read_text()) == before
+
+
+def test_resume_after_interruption_loses_no_label(dataset_path, tmp_path, monkeypatch):
+    path, _ = dataset_path
+    config = resolve("smoke", {"task": "dial-turn", "method": "mr", "feedback": 150})
+    reference = Run(config, path, tmp_path / "ref", progress=False).execute()
+
+    from clarify.reward.ensemble import RewardTrainer
+
+    original = RewardTrainer.train
+    calls = {"n": 0}
+
+    def interrupted(self, buffer, epochs=None):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return original(self, buffer, epochs)
+
+    monkeypatch.setattr(RewardTrainer, "train", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        Run(config, path, tmp_path / "cut", progress=False).execute()
+    with np.load(tmp_path / "cut" / "labels.npz") as f:
+        assert len(f["label"]) == 100  # two finished rounds were kept
+    monkeypatch.setattr(RewardTrainer, "train", original)
+    resumed = Run(config, path, tmp_path / "cut", progress=False).execute()
+    with np.load(tmp_path / "ref" / "labels.npz") as a, np.load(tmp_path / "cut" / "labels.npz") as b:
+        for key in ("start0", "start1", "label", "round"):
+            np.testing.assert_array_equal(a[key], b[key])
+    assert resumed["labels"] == reference["labels"]
+    assert any(e["event"] == "resume" for e in RunDir(tmp_path / "cut").read_metrics())
+
+
+def test_iql_gt_needs_no_labels(dataset_path, tmp_path):
+    path, _ = dataset_path
+    summary = Run(resolve("smoke", {"task": "dial-turn", "method": "iql-gt"}), path, tmp_path / "gt",
+                  progress=False).execute()
+    assert summary["labels"]["total"] == 0 and summary["reward"]["pair_accuracy"] is None
+    assert summary["policy"]["last5_mean"] is not None
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--method", "best"], "unknown method"),
+        (["--method", "pt"], "not implemented yet"),
+        (["--task", "reach"], "unknown task"),
+        (["--feedback", "20"], "smaller than one round"),
+        (["--dataset", "MISSING"], "no such dataset file"),
+        (["--dataset", "CORRUPT"], "not a readable HDF5"),
+        (["--task", "hammer"], "dataset is for task"),
+        (["--reward.lr", "fast"], "cannot use 'fast' as float"),
+        (["--profile", "huge"], "unknown profile"),
+    ],
+)
+def test_bad_inputs_exit_2_with_one_line(dataset_path, tmp_path, capsys, args, message):
+    path, _ = dataset_path
+    corrupt = tmp_path / "corrupt.h5"
+    corrupt.write_bytes(b"not hdf5")
+    base = {"--task": "dial-turn", "--method": "oprl", "--dataset": str(path), "--out": str(tmp_path / "r")}
+    flags = dict(zip(args[::2], args[1::2]))
+    flags = {k: {"MISSING": str(tmp_path / "none.h5"), "CORRUPT": str(corrupt)}.get(v, v) for k, v in flags.items()}
+    merged = base | flags
+    argv = ["train"] + [x for kv in merged.items() for x in kv]
+    if "--profile" not in merged:
+        argv += ["--profile", "smoke"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "r" / "summary.json").exists()
+
+
+def test_train_help_lists_every_knob(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    for flag in ("--skip-rate", "--feedback", "--reward.lr", "--iql.num_updates", "--encoder.", "--selection.n_bins",
+                 "--teacher.mistake_prob", "--encoder.n_init_steps"):
+        assert flag in text, flag
+    assert "default: 0.0003" in text
