@@ -2,8 +2,11 @@ import os
 
 import numpy as np
 import pytest
+import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Test models are tiny: one thread avoids OpenMP spin-waiting, which makes small ops slow on 2 busy cores.
+torch.set_num_threads(1)
 
 from clarify.data.dataset import OfflineDataset  # noqa: E402
 
