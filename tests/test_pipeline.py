@@ -135,3 +135,22 @@ def test_train_help_lists_every_knob(capsys):
                  "--teacher.mistake_prob", "--encoder.n_init_steps"):
         assert flag in text, flag
     assert "default: 0.0003" in text
+
+
+def test_clarify_method_runs_and_plots(dataset_path, tmp_path, capsys):
+    path, _ = dataset_path
+    out = tmp_path / "clarify"
+    assert _train(["--task", "dial-turn", "--method", "clarify", "--dataset", str(path), "--out", str(out),
+                   "--encoder.n_init_steps", "20"]) == 0
+    run = RunDir(out)
+    rounds = [e for e in run.read_metrics() if e["event"] == "round"]
+    assert [r["selector"] for r in rounds] == ["uniform", "rejection"]
+    selection = rounds[1]["selection"]
+    assert 0 <= selection["accepted_share"] <= 1 and len(selection["density"]["rho"]) == 32
+    assert "encoder_loss" in rounds[0] and (run.checkpoints / "encoder.pt").is_file()
+    for name in ("feedback.png", "distance_histograms.png", "policy_curve.png", "embedding_tsne.png"):
+        (run.figures / name).unlink()
+    capsys.readouterr()
+    assert main(["plot", str(out)]) == 0
+    for name in ("feedback.png", "distance_histograms.png", "policy_curve.png", "embedding_tsne.png"):
+        assert (run.figures / name).is_file(), name

@@ -9,7 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from clarify.config import apply_overrides
-from clarify.embedding.encoder import EncoderConfig
+from clarify.embedding.encoder import ENCODER_PROFILES, EncoderConfig
 from clarify.errors import ClarifyError
 from clarify.feedback.teacher import TeacherConfig
 from clarify.policy.iql import IQLConfig
@@ -52,8 +52,7 @@ PROFILES: dict[str, dict] = {
     "fast": {
         "feedback": 500,
         "reward": {"epochs": 20},
-        "encoder": {"hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 64, "recon_batch_size": 64,
-                    "n_init_steps": 600, "n_emb_steps": 100},
+        "encoder": ENCODER_PROFILES["fast"],
         "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10},
     },
     # Seconds, for tests.
@@ -62,8 +61,7 @@ PROFILES: dict[str, dict] = {
         "heldout_pairs": 200,
         "heldout_segments": 200,
         "reward": {"epochs": 2, "hidden_dim": 32},
-        "encoder": {"hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
-                    "n_init_steps": 10, "n_emb_steps": 5},
+        "encoder": ENCODER_PROFILES["smoke"] | {"n_init_steps": 10, "n_emb_steps": 5},
         "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32},
     },
 }

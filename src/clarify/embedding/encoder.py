@@ -16,11 +16,13 @@ Architecture, both halves pre-LayerNorm transformers of width ``hidden_dim``:
   ``LayerNorm -> Linear -> tanh``.
 
 Dropout (embedding, attention probabilities, both residual branches, as in GPT-2/BERT) draws its
-masks from an explicit ``torch.Generator`` passed to ``forward``, never from the global RNG.
+masks from the ``torch.Generator`` passed to ``forward`` (``None`` falls back to torch's default
+generator; ``EncoderTrainer`` always passes its own, so training never touches the global RNG).
 Speed (see ``benchmarks/encoder_throughput.py``): one fused QKV projection per block, attention as
 ``baddbmm -> softmax -> bmm`` with a cheap 16-bit-integer dropout mask in training and
 ``scaled_dot_product_attention`` (fused kernel) when no dropout is active, and callers pack every
-segment of a step into one batch.
+segment of a step into one batch. On CPU the step is matmul-bound, so most of the gain there
+comes from bf16 autocast (``EncoderConfig.bf16``).
 """
 
 from __future__ import annotations
@@ -84,7 +86,8 @@ class EncoderConfig:
     state_norm_eps: float = 1e-3
     """Added to the dataset state std before dividing (as in the reference IQL)."""
     bf16: str = "off"
-    """bf16 autocast for matmuls: "off", "on", or "auto" (only on CPUs with AMX-BF16; CUDA: never)."""
+    """CPU bf16 autocast for matmuls: "off", "on", or "auto" (on CPUs with AMX-BF16 or AVX512-BF16).
+    Weights, optimizer, losses and the residual stream stay fp32. Ignored on CUDA."""
 
     @property
     def ffn_dim(self) -> int:
@@ -99,8 +102,8 @@ class EncoderConfig:
             raise ClarifyError(f"encoder: activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
         if self.bf16 not in ("off", "on", "auto"):
             raise ClarifyError(f"encoder: bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
-        if self.batch_size < 1 or self.recon_batch_size < 0:
-            raise ClarifyError("encoder: batch_size must be >= 1 and recon_batch_size >= 0")
+        if self.batch_size < 1 or self.recon_batch_size < 1:
+            raise ClarifyError("encoder: batch_size and recon_batch_size must be >= 1")
         return self
 
     @classmethod
@@ -116,16 +119,18 @@ class EncoderConfig:
 
 ENCODER_PROFILES: dict[str, dict] = {
     "paper": {},
-    # ~6-7 steps/s on 2 shared CPU cores (benchmarks/encoder_throughput.py): 600 + 10 x 100 steps
-    # of the fast run profile fit in ~3-4 CPU minutes.
+    # 1/32 of the paper's per-step work. Measured on 2 shared EPYC cores, one torch thread
+    # (benchmarks/encoder_throughput.py): 4-5 steps per CPU-second in fp32, 7-8 with bf16, so
+    # n_init + 10 rounds x n_emb = 800 steps take ~100-115 s (bf16) to ~160-200 s (fp32).
     "fast": {
         "hidden_dim": 64,
         "n_layers": 2,
         "n_heads": 2,
         "batch_size": 64,
         "recon_batch_size": 64,
-        "n_init_steps": 600,
-        "n_emb_steps": 100,
+        "n_init_steps": 400,
+        "n_emb_steps": 40,
+        "bf16": "auto",
     },
     # For tests and smoke runs: seconds, not minutes; learns little.
     "smoke": {
@@ -139,20 +144,21 @@ ENCODER_PROFILES: dict[str, dict] = {
     },
 }
 
-_ACTIVATIONS = {"relu": F.relu, "gelu": F.gelu}
+_ACTIVATIONS = {"relu": F.relu, "gelu": lambda x, inplace=False: F.gelu(x)}
 
 
 # ----------------------------------------------------------------------------------------------
 # Dropout with an explicit generator
 
 
-def dropout_scale_mask(
+def dropout_multiplier(
     shape: tuple[int, ...], p: float, generator: torch.Generator | None, device, dtype
 ) -> torch.Tensor:
-    """Inverted-dropout multiplier (0 or 1/(1-p)) of ``shape``, drawn from ``generator``.
+    """Inverted-dropout multiplier of ``shape`` (0 or 1/(1-p)), drawn from ``generator``.
 
     Each element uses 16 random bits (four per int64 draw), about 6x faster on CPU than
     ``bernoulli_``; the drop probability is rounded to a multiple of 2**-16 (0.1 -> 0.100006).
+    A float multiplier (one multiply forward, one backward) measured faster than a bool mask.
     """
     numel = math.prod(shape)
     words = torch.randint(
@@ -165,9 +171,10 @@ def dropout_scale_mask(
 
 
 def dropout(x: torch.Tensor, p: float, training: bool, generator: torch.Generator | None) -> torch.Tensor:
+    """Inverted dropout with an explicit generator."""
     if not training or p == 0.0:
         return x
-    return x * dropout_scale_mask(tuple(x.shape), p, generator, x.device, x.dtype)
+    return x * dropout_multiplier(tuple(x.shape), p, generator, x.device, x.dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -207,7 +214,7 @@ class TransformerBlock(nn.Module):
                 alpha=self.head_dim**-0.5,
             )
             probs = torch.softmax(scores, dim=-1)
-            probs = probs * dropout_scale_mask(tuple(probs.shape), self.p, generator, x.device, probs.dtype)
+            probs = dropout(probs, self.p, True, generator)
             out = torch.bmm(probs, v).view(n, self.n_heads, t, self.head_dim)
         else:
             out = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal)
@@ -215,7 +222,7 @@ class TransformerBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         x = x + dropout(self.attention(self.ln_attn(x), generator), self.p, self.training, generator)
-        hidden = self.ffn_out(self.act(self.ffn_in(self.ln_ffn(x))))
+        hidden = self.ffn_out(self.act(self.ffn_in(self.ln_ffn(x)), inplace=True))
         return x + dropout(hidden, self.p, self.training, generator)
 
 

@@ -24,8 +24,9 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def recon_loss(pred_actions: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """L_recon (Eq. recon): mean over segments and steps of ``||a_hat - a||_2``.
 
-    The paper's form (the L2 norm of the error, not squared) is used rather than HIM's MSE: it is
-    what Eq. recon states and what the lambdas of Eq. total_loss were reported with.
+    The paper's form (the L2 norm of each step's action error, not squared) is used rather than
+    HIM's per-coordinate MSE, because Eq. recon states it; for actions in [-1, 1] it is of the same
+    order as the distance-based contrastive terms that the lambdas weigh it against.
     """
     return l2_distance(pred_actions, actions).mean()
 
@@ -56,6 +57,19 @@ def quadrilateral_loss(
         - l2_distance(z_minus, z_minus2)
     )
     return -margin.sum() / max(margin.numel(), 1)
+
+
+def ordered_pairs(n: int, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """Index arrays ``(i, j)`` of all n(n-1) ordered pairs with i != j among n items (empty if n < 2).
+
+    Used to form every pair of clear queries of a batch for L_quad.
+    """
+    if n < 2:
+        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        return empty, empty
+    i = torch.arange(n, device=device).repeat_interleave(n - 1)
+    offsets = torch.arange(1, n, device=device).repeat(n)
+    return i, (i + offsets) % n
 
 
 def norm_loss(z: torch.Tensor, form: str = "squared") -> torch.Tensor:

@@ -1,0 +1,27 @@
+"""CLARIFY's preference-aware trajectory embedding: encoder/decoder, the four losses, the trainer."""
+
+from clarify.embedding.encoder import ENCODER_PROFILES, EncoderConfig, EncoderDecoder
+from clarify.embedding.losses import (
+    ambiguity_loss,
+    l2_distance,
+    norm_loss,
+    ordered_pairs,
+    quadrilateral_loss,
+    recon_loss,
+    total_loss,
+)
+from clarify.embedding.trainer import EncoderTrainer
+
+__all__ = [
+    "ENCODER_PROFILES",
+    "EncoderConfig",
+    "EncoderDecoder",
+    "EncoderTrainer",
+    "ambiguity_loss",
+    "l2_distance",
+    "norm_loss",
+    "ordered_pairs",
+    "quadrilateral_loss",
+    "recon_loss",
+    "total_loss",
+]

@@ -1,0 +1,274 @@
+"""Training and using CLARIFY's embedding (Section 4.3, Eq. total_loss).
+
+One step of ``EncoderTrainer.train``:
+
+1. draw ``batch_size`` labelled queries from D_p (with replacement) and ``recon_batch_size``
+   random segments of the dataset (tau ~ D, as in Eq. recon and the reference code's BDT batch);
+2. embed all of these segments in ONE encoder pass (packed batch);
+3. L_recon: decode the random segments' actions from their embeddings and states;
+   L_norm: over every embedding of the step;
+   L_amb: the batch's clear pairs (p in {0, 1}) against its ambiguous ones (no_cop; B-Pref's
+   "equal" answers, label 3, count as ambiguous: the teacher found the two alike);
+   L_quad: every ordered pair (i, j), i != j, of the batch's clear queries, each oriented as
+   (preferred, other) -- the whole O(n^2) set of Eq. loss_quad inside the batch;
+4. Eq. total_loss, backward, global grad-norm clip, AdamW.
+
+States are normalised with the dataset's mean and std (+ eps) for training and for ``embed``
+alike, and every segment carries its true in-episode timesteps (NOTES.md, "Embeddings for
+selection"). All randomness comes from the trainer's own numpy and torch generators.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from clarify.data.dataset import TransitionView
+from clarify.data.segments import SegmentIndex
+from clarify.embedding.encoder import EncoderConfig, EncoderDecoder
+from clarify.embedding.losses import (
+    ambiguity_loss,
+    norm_loss,
+    ordered_pairs,
+    quadrilateral_loss,
+    recon_loss,
+    total_loss,
+)
+from clarify.errors import ClarifyError
+from clarify.feedback.buffer import PreferenceBuffer
+from clarify.feedback.queries import FIRST, NO_COP, SECOND
+
+_EQUAL = 3
+"""B-Pref's "equally preferable" label (``clarify.feedback.teacher.EQUAL``): ambiguous for L_amb."""
+
+LOSS_NAMES = ("loss", "recon", "amb", "quad", "norm")
+
+
+def cpu_bf16_support() -> str | None:
+    """The CPU's native bf16 matmul instructions: "amx_bf16", "avx512_bf16", or None.
+
+    With either, oneDNN runs bf16 matmuls well above fp32 speed (measured on an AMD EPYC with
+    avx512_bf16: a fast-profile step 1.6-1.8x, a paper-size step 2.0-2.4x faster, with loss curves
+    matching fp32 to within 0.03 while seeds differ by 0.5; see benchmarks/encoder_throughput.py).
+    """
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split())
+                    for name in ("amx_bf16", "avx512_bf16"):
+                        if name in flags:
+                            return name
+                    return None
+    except OSError:
+        pass
+    return None
+
+
+class EncoderTrainer:
+    """Holds the encoder/decoder, AdamW, the state normalisation and the generators."""
+
+    def __init__(
+        self,
+        view: TransitionView,
+        segments: SegmentIndex,
+        config: EncoderConfig,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ):
+        config.validate()
+        if segments.length != config.segment_length:
+            raise ClarifyError(
+                f"encoder: segments have length {segments.length}, config.segment_length is {config.segment_length}"
+            )
+        self.config = config
+        self.segments = segments
+        self.device = torch.device(device)
+        self.seed = seed
+        self.steps_done = 0
+
+        timesteps = view.timesteps
+        if int(timesteps.max()) >= config.max_timestep:
+            raise ClarifyError(
+                f"encoder: episodes reach timestep {int(timesteps.max())}, "
+                f"but config.max_timestep is {config.max_timestep}"
+            )
+        observations = np.asarray(view.observations, np.float64)
+        self.state_mean = observations.mean(axis=0).astype(np.float32)
+        self.state_std = (observations.std(axis=0) + config.state_norm_eps).astype(np.float32)
+        # The whole dataset lives on the device, so a batch is one gather there (no host copies).
+        self._states = torch.as_tensor(self.normalize_states(view.observations), device=self.device)
+        self._actions = torch.as_tensor(np.asarray(view.actions, np.float32), device=self.device)
+        self._timesteps = torch.as_tensor(timesteps, dtype=torch.int64, device=self.device)
+        self._offsets = torch.arange(config.segment_length, device=self.device)
+
+        self.np_rng = np.random.default_rng(seed)
+        init_generator = torch.Generator().manual_seed(seed)  # CPU init: same weights on any device
+        self.model = EncoderDecoder(view.observations.shape[1], view.actions.shape[1], config, init_generator)
+        self.model.to(self.device)
+        self.dropout_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay, **fused
+        )
+        self.use_bf16 = self.device.type == "cpu" and (
+            config.bf16 == "on" or (config.bf16 == "auto" and cpu_bf16_support() is not None)
+        )
+
+    # ------------------------------------------------------------------------------------------
+
+    def normalize_states(self, observations: np.ndarray) -> np.ndarray:
+        """The one state normalisation used for training and for embedding."""
+        return ((np.asarray(observations, np.float32) - self.state_mean) / self.state_std).astype(np.float32)
+
+    def _gather(self, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        rows = starts[:, None] + self._offsets
+        return self._states[rows], self._actions[rows], self._timesteps[rows]
+
+    def _autocast(self):
+        if self.use_bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    # ------------------------------------------------------------------------------------------
+
+    def train(self, buffer: PreferenceBuffer, steps: int, progress: bool = False) -> dict:
+        """``steps`` gradient steps on Eq. total_loss; returns the mean of each loss over the steps.
+
+        With an empty buffer only L_recon and L_norm are trained (no preference to learn from).
+        """
+        config = self.config
+        labels_all = np.asarray(buffer.label)
+        known = np.isin(labels_all, (FIRST, SECOND, NO_COP, _EQUAL))
+        if not known.all():
+            raise ClarifyError(f"encoder: preference buffer has unknown labels {sorted(set(labels_all[~known]))}")
+        valid = np.isin(buffer.start0, self.segments.starts) & np.isin(buffer.start1, self.segments.starts)
+        if not valid.all():
+            first_bad = int(np.flatnonzero(~valid)[0])
+            raise ClarifyError(
+                f"encoder: query {first_bad} of the preference buffer is not a pair of valid segment starts "
+                f"for this dataset ({int(buffer.start0[first_bad])}, {int(buffer.start1[first_bad])})"
+            )
+        start0 = torch.as_tensor(np.asarray(buffer.start0, np.int64), device=self.device)
+        start1 = torch.as_tensor(np.asarray(buffer.start1, np.int64), device=self.device)
+        labels = torch.as_tensor(labels_all.astype(np.int64), device=self.device)
+        n_labelled = len(labels_all)
+
+        self.model.train()
+        sums = torch.zeros(len(LOSS_NAMES), device=self.device)
+        iterator = range(steps)
+        if progress:
+            from tqdm.auto import tqdm
+
+            iterator = tqdm(iterator, desc="encoder", unit="step", leave=False)
+        for _ in iterator:
+            recon_starts = self.segments.sample(self.np_rng, config.recon_batch_size)
+            recon_starts = torch.as_tensor(recon_starts, device=self.device)
+            if n_labelled:
+                picked = torch.as_tensor(self.np_rng.integers(n_labelled, size=config.batch_size), device=self.device)
+                starts = torch.cat([recon_starts, start0[picked], start1[picked]])
+                batch_labels = labels[picked]
+            else:
+                starts = recon_starts
+                batch_labels = labels[:0]
+            losses = self._losses(starts, batch_labels)
+            loss = losses[0]
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), config.grad_clip, foreach=True)
+            self.optimizer.step()
+            sums += torch.stack(losses).detach()
+            self.steps_done += 1
+        means = (sums / max(steps, 1)).tolist()
+        return {**dict(zip(LOSS_NAMES, means)), "steps": steps}
+
+    def _losses(self, starts: torch.Tensor, batch_labels: torch.Tensor) -> list[torch.Tensor]:
+        """[total, recon, amb, quad, norm] for one packed batch: recon segments, then seg0s, then seg1s."""
+        config = self.config
+        n_recon = config.recon_batch_size
+        states, actions, timesteps = self._gather(starts)
+        with self._autocast():
+            z = self.model.encode(states, actions, timesteps, self.dropout_generator)
+            predicted = self.model.decode(z[:n_recon], states[:n_recon], timesteps[:n_recon], self.dropout_generator)
+        z = z.float()
+        recon = recon_loss(predicted.float(), actions[:n_recon])
+        norm = norm_loss(z)
+
+        z0, z1 = z[n_recon:].chunk(2) if len(batch_labels) else (z[:0], z[:0])
+        is_clear = (batch_labels == FIRST) | (batch_labels == SECOND)
+        amb = ambiguity_loss(z0, z1, is_clear)
+
+        # Orient clear queries as (preferred, other); label SECOND means z1 is preferred.
+        second_preferred = (batch_labels == SECOND)[:, None]
+        z_plus = torch.where(second_preferred, z1, z0)[is_clear]
+        z_minus = torch.where(second_preferred, z0, z1)[is_clear]
+        i, j = ordered_pairs(len(z_plus), self.device)
+        quad = quadrilateral_loss(z_plus[i], z_minus[i], z_plus[j], z_minus[j])
+
+        total = total_loss(
+            recon,
+            amb,
+            quad,
+            norm,
+            lambda_amb=config.lambda_amb,
+            lambda_quad=config.lambda_quad,
+            lambda_norm=config.lambda_norm,
+            use_amb_loss=config.use_amb_loss,
+            use_quad_loss=config.use_quad_loss,
+        )
+        return [total, recon, amb, quad, norm]
+
+    # ------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def embed(self, starts: np.ndarray, batch: int = 1024) -> np.ndarray:
+        """Embeddings ``(n, embedding_dim)`` float32 of the segments starting at ``starts`` (eval mode:
+        no dropout; normalised states; true timesteps; fp32). Deterministic, independent of batching."""
+        starts = np.asarray(starts, np.int64).reshape(-1)
+        if len(starts) and (starts.min() < 0 or starts.max() + self.config.segment_length > len(self._states)):
+            raise ClarifyError("encoder: a segment start lies outside the dataset")
+        was_training = self.model.training
+        self.model.eval()
+        out = []
+        for begin in range(0, len(starts), batch):
+            chunk = torch.as_tensor(starts[begin : begin + batch], device=self.device)
+            states, actions, timesteps = self._gather(chunk)
+            out.append(self.model.encode(states, actions, timesteps).cpu())  # fp32 even if trained in bf16
+        self.model.train(was_training)
+        if not out:
+            return np.zeros((0, self.config.embedding_dim), np.float32)
+        return torch.cat(out).numpy()
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume: weights, optimizer, normalisation, generators, config.
+
+        A snapshot (deep copy): later training does not change it, and loading it into another
+        trainer shares no tensors with this one. Only tensors and plain Python values, so
+        ``torch.load(..., weights_only=True)`` reads it back.
+        """
+        return {
+            "model": copy.deepcopy(self.model.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "state_mean": torch.from_numpy(self.state_mean.copy()),
+            "state_std": torch.from_numpy(self.state_std.copy()),
+            "config": asdict(self.config),
+            "steps_done": self.steps_done,
+            "np_rng": self.np_rng.bit_generator.state,
+            "dropout_generator": self.dropout_generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["config"] != asdict(self.config):
+            raise ClarifyError("encoder: checkpoint was written with a different EncoderConfig")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        mean, std = np.asarray(state["state_mean"]), np.asarray(state["state_std"])
+        if not (np.allclose(mean, self.state_mean) and np.allclose(std, self.state_std)):
+            raise ClarifyError("encoder: checkpoint's state normalisation does not match this dataset")
+        self.steps_done = int(state["steps_done"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+        self.dropout_generator.set_state(state["dropout_generator"])
