@@ -20,4 +20,4 @@ def render_segment(dataset: OfflineDataset, start: int, length: int, size: int =
         raise ClarifyError(f"segment [{start}, {start + length}) lies outside the dataset ({len(dataset)} rows)")
     rows = slice(start, start + length)
     variation = None if dataset.variation is None else int(dataset.variation[start])
-    return render_states(dataset.task, dataset.qpos[rows], dataset.qvel[rows], variation, size)
+    return render_states(dataset.task, dataset.qpos[rows], dataset.qvel[rows], variation, size, seed=max(dataset.seed, 0))

@@ -22,6 +22,8 @@ The Metaworld variation of an episode indexes the variations of ``make_env(task,
 from __future__ import annotations
 
 import multiprocessing
+import warnings
+from contextlib import ExitStack
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,12 +76,12 @@ SCHEDULE = Schedule()
 
 TASK_CALIBRATION: dict[str, TaskCalibration] = {
     # paper quality in the comment; s_half is in env steps of the notional 1M-step run.
-    "box-close": TaskCalibration(half_skill_steps=400_000),  # q 9.0
+    "box-close": TaskCalibration(half_skill_steps=330_000),  # q 9.0
     "dial-turn": TaskCalibration(half_skill_steps=150_000),  # q 3.5
     "drawer-open": TaskCalibration(half_skill_steps=45_000),  # q 1.0
     "handle-pull-side": TaskCalibration(half_skill_steps=110_000),  # q 2.5
     "hammer": TaskCalibration(half_skill_steps=220_000),  # q 5.0
-    "peg-insert-side": TaskCalibration(half_skill_steps=220_000),  # q 5.0
+    "peg-insert-side": TaskCalibration(half_skill_steps=170_000),  # q 5.0
     "sweep-into": TaskCalibration(half_skill_steps=70_000, offset_scale=1.5),  # q 1.5
 }
 
@@ -194,22 +196,35 @@ def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -
     return out
 
 
-# One env and one expert per worker process, built by the pool initialiser.
-_worker: dict = {}
+def _ignore_expert_warnings() -> None:
+    # Metaworld's experts warn that their raw actions exceed [-1, 1]; we clip them on purpose.
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
 
 
-def _init_worker(task: str, seed: int) -> None:
+def _make_roller(task: str, seed: int):
+    """A function plan -> episode arrays, owning one env and one expert."""
     from metaworld.policies import ENV_POLICY_MAP
 
     spec = get_task(task)
-    _worker.update(spec=spec, seed=seed, env=make_env(spec, seed), expert=ENV_POLICY_MAP[spec.env_id]())
+    env, expert = make_env(spec, seed), ENV_POLICY_MAP[spec.env_id]()
+    return lambda plan: rollout_episode(env, expert, spec, plan, seed)
+
+
+_worker_roller = None
+"""The roller of a pool worker process, built once by the pool initialiser."""
+
+
+def _init_worker(task: str, seed: int) -> None:
+    global _worker_roller
+    _ignore_expert_warnings()
+    _worker_roller = _make_roller(task, seed)
 
 
 def _rollout_in_worker(plan: EpisodePlan) -> dict[str, np.ndarray]:
-    return rollout_episode(_worker["env"], _worker["expert"], _worker["spec"], plan, _worker["seed"])
+    return _worker_roller(plan)
 
 
-def _check_arguments(spec: TaskSpec, quality: float, episodes: int | None, workers: int) -> None:
+def _check_arguments(spec: TaskSpec, quality: float, episodes: int | None, seed: int, workers: int) -> None:
     if spec.suite != "metaworld":
         raise ClarifyError(f"task {spec.name}: the scripted source covers Metaworld tasks only; use --source sac")
     max_quality = RUN_STEPS / STEPS_PER_QUALITY
@@ -217,6 +232,8 @@ def _check_arguments(spec: TaskSpec, quality: float, episodes: int | None, worke
         raise ClarifyError(f"quality must be in (0, {max_quality:g}] (a run has {RUN_STEPS:,} steps), got {quality}")
     if episodes is not None and episodes < 1:
         raise ClarifyError(f"episodes must be >= 1, got {episodes}")
+    if seed < 0:
+        raise ClarifyError(f"seed must be >= 0, got {seed}")
     if workers < 1:
         raise ClarifyError(f"workers must be >= 1, got {workers}")
 
@@ -233,36 +250,37 @@ def generate_scripted(
 
     ``quality`` defaults to the task's paper quality; ``episodes`` defaults to the full size,
     3 x quality x 100,000 / 500 episodes. The result depends on ``seed`` only, not on ``workers``.
+    With ``workers > 1`` the episodes run in a forkserver pool, so a calling script needs the usual
+    ``if __name__ == "__main__":`` guard.
     """
     spec = get_task(task)
     quality = spec.paper_quality if quality is None else float(quality)
-    _check_arguments(spec, quality, episodes, workers)
+    _check_arguments(spec, quality, episodes, seed, workers)
     plans = plan_episodes(quality, spec.horizon, episodes)
 
-    bar = tqdm(total=len(plans), desc=f"{spec.name} q={quality:g}", unit="ep", disable=not progress)
-    if workers == 1:
-        _init_worker(spec.name, seed)
-        try:
-            results = []
-            for plan in plans:
-                results.append(_rollout_in_worker(plan))
-                bar.update()
-        finally:
-            _worker["env"].close()
-            _worker.clear()
-    else:
-        # forkserver, not fork: MuJoCo/EGL state must not be inherited from the parent.
-        context = multiprocessing.get_context("forkserver")
-        with context.Pool(min(workers, len(plans)), initializer=_init_worker, initargs=(spec.name, seed)) as pool:
-            results = []
-            for result in pool.imap(_rollout_in_worker, plans):
-                results.append(result)
-                bar.update()
-    bar.close()
+    horizon = spec.horizon
+    arrays: dict[str, np.ndarray] = {}
+    with ExitStack() as stack:
+        if workers == 1:
+            stack.enter_context(warnings.catch_warnings())  # restores the caller's filters afterwards
+            _ignore_expert_warnings()
+            rollouts = map(_make_roller(spec.name, seed), plans)
+        else:
+            # forkserver, not fork: MuJoCo/EGL state must not be inherited from the parent.
+            context = multiprocessing.get_context("forkserver")
+            pool = stack.enter_context(
+                context.Pool(min(workers, len(plans)), initializer=_init_worker, initargs=(spec.name, seed))
+            )
+            rollouts = pool.imap(_rollout_in_worker, plans)
+        bar = tqdm(rollouts, total=len(plans), desc=f"{spec.name} q={quality:g}", unit="ep", disable=not progress)
+        for i, episode in enumerate(bar):
+            if not arrays:  # allocate once: full-size datasets run to gigabytes, so never concatenate
+                arrays = {key: np.empty((len(plans) * horizon,) + v.shape[1:], v.dtype) for key, v in episode.items()}
+            for key, value in episode.items():
+                arrays[key][i * horizon : (i + 1) * horizon] = value
 
-    arrays = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
     timeouts = np.zeros(len(arrays["rewards"]), bool)
-    timeouts[spec.horizon - 1 :: spec.horizon] = True
+    timeouts[horizon - 1 :: horizon] = True
     return OfflineDataset(
         task=spec.name,
         observations=arrays["observations"],

@@ -1,0 +1,148 @@
+"""Scripted-expert Metaworld datasets: layout, determinism, file round trip, and that quality matters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clarify.data import load_dataset, save_dataset
+from clarify.data.scripted import (
+    SCHEDULE,
+    TASK_CALIBRATION,
+    behaviour_at,
+    full_size_episodes,
+    generate_scripted,
+    plan_episodes,
+)
+from clarify.errors import ClarifyError
+from clarify.tasks import TASKS
+from clarify.tasks.envs import make_env
+
+TASK = "dial-turn"  # the fastest Metaworld task to simulate
+ARRAY_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "success", "qpos", "qvel", "variation")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return generate_scripted(TASK, episodes=4, seed=7, workers=1, progress=False)
+
+
+def assert_same_arrays(a, b):
+    for key in ARRAY_KEYS:
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+
+
+def test_tiny_dataset_layout(tiny):
+    n = 4 * 500
+    assert len(tiny) == n and tiny.n_episodes == 4
+    assert tiny.observations.shape == (n, 39) and tiny.observations.dtype == np.float32
+    assert tiny.actions.shape == (n, 4) and tiny.actions.dtype == np.float32
+    assert tiny.rewards.shape == (n,) and tiny.rewards.dtype == np.float32
+    assert tiny.success.shape == (n,) and tiny.success.dtype == np.bool_
+    assert tiny.qpos.dtype == np.float64 and tiny.qvel.dtype == np.float64 and len(tiny.qpos) == len(tiny.qvel) == n
+    assert tiny.variation.dtype == np.int16
+    assert np.flatnonzero(tiny.timeouts).tolist() == [499, 999, 1499, 1999]
+    assert not tiny.terminals.any()
+    assert np.abs(tiny.actions).max() <= 1.0
+    assert tiny.source == "scripted" and tiny.quality == TASKS[TASK].paper_quality and tiny.seed == 7
+    per_episode_variation = tiny.variation.reshape(4, 500)
+    assert (per_episode_variation == per_episode_variation[:, :1]).all()
+    assert ((0 <= tiny.variation) & (tiny.variation < 50)).all()
+
+
+def test_recorded_episode_replays_exactly(tiny):
+    """Actions are the executed ones and qpos/qvel the state *before* each step: a replay matches."""
+    env = make_env(TASK, tiny.seed)
+    episode = slice(500, 1000)
+    obs, _ = env.reset(options={"variation": int(tiny.variation[500])})
+    for t in range(500, 1000):
+        np.testing.assert_array_equal(obs, tiny.observations[t])
+        qpos, qvel = env.physics_state()
+        np.testing.assert_array_equal(qpos, tiny.qpos[t])
+        np.testing.assert_array_equal(qvel, tiny.qvel[t])
+        obs, reward, _, _, info = env.step(tiny.actions[t])
+        assert np.float32(reward) == tiny.rewards[t]
+        assert info["success"] == tiny.success[t]
+    assert not np.array_equal(tiny.qpos[episode][0], tiny.qpos[episode][-1])
+
+
+def test_same_seed_same_data_independent_of_workers(tiny):
+    again = generate_scripted(TASK, episodes=4, seed=7, workers=2, progress=False)
+    assert_same_arrays(tiny, again)
+
+
+def test_different_seed_different_data(tiny):
+    other = generate_scripted(TASK, episodes=4, seed=8, workers=1, progress=False)
+    assert not np.array_equal(tiny.actions, other.actions)
+    assert not np.array_equal(tiny.observations, other.observations)
+
+
+def test_round_trip_through_file(tiny, tmp_path):
+    loaded = load_dataset(save_dataset(tiny, tmp_path / "tiny.h5"))
+    assert_same_arrays(tiny, loaded)
+    assert (loaded.task, loaded.source, loaded.quality, loaded.seed) == (TASK, "scripted", tiny.quality, 7)
+
+
+def test_higher_quality_gives_better_data():
+    # Quality 0.2 ends 20,000 steps into the notional run (skill ~0.02): the expert barely acts.
+    # Quality 10 is a whole run (skill up to ~0.98). 12 episodes each separate them robustly.
+    low = generate_scripted(TASK, quality=0.2, episodes=12, seed=0, workers=2, progress=False)
+    high = generate_scripted(TASK, quality=10.0, episodes=12, seed=0, workers=2, progress=False)
+    assert high.episode_success().mean() > low.episode_success().mean()
+    assert high.episode_returns().mean() > 2 * low.episode_returns().mean()
+
+
+def test_plan_full_size_and_subsample():
+    quality = 3.5
+    full = plan_episodes(quality, 500)
+    assert full_size_episodes(quality, 500) == 700
+    assert len(full) == 3 * 700
+    small = plan_episodes(quality, 500, episodes=100)
+    assert len(small) == 100
+    assert [sum(p.run == run for p in small) for run in range(3)] == [34, 33, 33]
+    for plans in (full, small):
+        for run in range(3):
+            progress = np.array([p.progress for p in plans if p.run == run])
+            assert (np.diff(progress) > 0).all()  # poor to good within each run
+            assert 0 < progress.min() and progress.max() < quality * 100_000
+        # runs are stored one after the other
+        assert [p.run for p in plans] == sorted(p.run for p in plans)
+    # the subsample covers the same range of the notional run as the full size
+    assert np.mean([p.progress for p in small]) == pytest.approx(np.mean([p.progress for p in full]), rel=0.01)
+
+
+@pytest.mark.parametrize("task", sorted(TASK_CALIBRATION))
+def test_behaviour_improves_along_the_run(task):
+    warmup = behaviour_at(SCHEDULE.warmup_steps / 2, task)
+    assert warmup.random_only
+    steps = np.linspace(SCHEDULE.warmup_steps, 1_000_000, 50)
+    behaviours = [behaviour_at(s, task) for s in steps]
+    assert not any(b.random_only for b in behaviours)
+    for field in ("offset_halfwidth", "noise_std", "random_share"):
+        values = np.array([getattr(b, field) for b in behaviours])
+        assert (np.diff(values) <= 0).all(), field
+        assert values[-1] < values[0], field
+
+
+def test_every_metaworld_task_is_calibrated():
+    assert set(TASK_CALIBRATION) == {name for name, spec in TASKS.items() if spec.suite == "metaworld"}
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(task="walker-walk"), "--source sac"),
+        (dict(task="cheetah-run"), "--source sac"),
+        (dict(task="no-such-task"), "unknown task"),
+        (dict(task=TASK, quality=0.0), "quality"),
+        (dict(task=TASK, quality=-1.0), "quality"),
+        (dict(task=TASK, quality=10.5), "quality"),
+        (dict(task=TASK, quality=float("nan")), "quality"),
+        (dict(task=TASK, episodes=0), "episodes"),
+        (dict(task=TASK, workers=0), "workers"),
+        (dict(task=TASK, seed=-1), "seed"),
+    ],
+)
+def test_bad_arguments(kwargs, message):
+    with pytest.raises(ClarifyError, match=message):
+        generate_scripted(progress=False, **kwargs)
