@@ -51,7 +51,7 @@ PROFILES: dict[str, dict] = {
     # A CPU run of minutes that still shows the methods apart (see README for measured times).
     "fast": {
         "feedback": 500,
-        "reward": {"epochs": 20},
+        "reward": {"epochs": 20, "hidden_dim": 128},
         "encoder": ENCODER_PROFILES["fast"],
         "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10},
     },

@@ -1,0 +1,144 @@
+"""Evaluation rollouts: several environments stepped in lockstep with one batched policy call.
+
+Episode ``j`` of an evaluation always starts from ``reset(seed=episode_seeds[j])`` in an env built
+with the evaluation seed, whatever env runs it. Results are therefore exactly reproducible for a
+given (seed, num_envs), and independent of ``num_envs`` up to the floating-point rounding of
+``act_fn`` on batches of different sizes. Metaworld scores the percentage of episodes with any
+success step (the paper's criterion); DMControl the mean episodic return. ``PolicyEvaluator``
+builds its environments once, for repeated evaluation during training.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from clarify.errors import ClarifyError
+from clarify.tasks import TaskSpec, get_task
+from clarify.tasks.envs import make_env
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+"""A deterministic policy on a batch of raw observations [n, obs_dim] -> actions [n, act_dim]."""
+
+
+def episode_seeds(seed: int, episodes: int) -> np.ndarray:
+    """The reset seed of every evaluation episode, drawn from ``seed``."""
+    return np.random.default_rng(seed).integers(0, 2**31 - 1, size=episodes)
+
+
+class PolicyEvaluator:
+    """Evaluation on a fixed set of episodes, with the environments built once and reused.
+
+    Calling it as ``evaluator(act_fn, step)`` returns the score, so an instance can be passed
+    directly as ``train_iql(..., evaluate=evaluator)``; ``run(act_fn)`` returns the full result
+    of ``evaluate_policy``. Every run plays the same episodes (the same reset seeds).
+    """
+
+    def __init__(
+        self,
+        task: str | TaskSpec,
+        episodes: int = 20,
+        seed: int = 0,
+        num_envs: int | None = None,
+        stop_on_success: bool = False,
+    ):
+        self.spec = get_task(task) if isinstance(task, str) else task
+        if episodes < 1:
+            raise ClarifyError(f"evaluate_policy: episodes must be >= 1, got {episodes}")
+        self.episodes, self.seed, self.stop_on_success = episodes, seed, stop_on_success
+        self.num_envs = max(1, min(episodes, num_envs or 10))
+        self.seeds = episode_seeds(seed, episodes)
+        self.envs = [make_env(self.spec, seed) for _ in range(self.num_envs)]
+        self.last_result: dict | None = None
+
+    def __call__(self, act_fn: ActFn, step: int | None = None) -> float:
+        return self.run(act_fn)["score"]
+
+    def run(self, act_fn: ActFn) -> dict:
+        spec, envs, episodes = self.spec, self.envs, self.episodes
+        returns = np.zeros(episodes)
+        lengths = np.zeros(episodes, dtype=np.int64)
+        successes = np.zeros(episodes, dtype=bool)
+        observations = np.zeros((len(envs), spec.obs_dim), np.float32)
+        running = [-1] * len(envs)  # the episode each env plays (-1: none left)
+        next_episode = 0
+
+        def start(k: int) -> None:
+            nonlocal next_episode
+            if next_episode < episodes:
+                running[k] = next_episode
+                observations[k], _ = envs[k].reset(seed=int(self.seeds[next_episode]))
+                next_episode += 1
+            else:
+                running[k] = -1
+
+        for k in range(len(envs)):
+            start(k)
+        while True:
+            active = [k for k, j in enumerate(running) if j >= 0]
+            if not active:
+                break
+            actions = np.asarray(act_fn(observations[active]), dtype=np.float32)
+            if actions.shape != (len(active), spec.act_dim):
+                raise ClarifyError(
+                    f"evaluate_policy: act_fn returned shape {actions.shape}, expected {(len(active), spec.act_dim)}"
+                )
+            for row, k in enumerate(active):
+                j = running[k]
+                obs, reward, terminated, truncated, info = envs[k].step(actions[row])
+                returns[j] += reward
+                lengths[j] += 1
+                successes[j] |= bool(info.get("success", False))
+                observations[k] = obs
+                if terminated or truncated or (self.stop_on_success and successes[j]):
+                    start(k)
+
+        result = {
+            "task": spec.name,
+            "metric": spec.metric,
+            "episodes": episodes,
+            "returns": returns.tolist(),
+            "lengths": lengths.tolist(),
+        }
+        if spec.metric == "success_rate":
+            result["success_rate"] = 100.0 * float(successes.mean())
+            result["successes"] = successes.tolist()
+            result["score"] = result["success_rate"]
+        else:
+            result["mean_return"] = float(returns.mean())
+            result["score"] = result["mean_return"]
+        self.last_result = result
+        return result
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+        self.envs = []
+
+    def __enter__(self) -> PolicyEvaluator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def evaluate_policy(
+    task: str | TaskSpec,
+    act_fn: ActFn,
+    episodes: int = 20,
+    seed: int = 0,
+    num_envs: int | None = None,
+    stop_on_success: bool = False,
+) -> dict:
+    """Run ``episodes`` full episodes of ``act_fn`` on ``task``, ``num_envs`` (default up to 10)
+    environments at a time, with one batched ``act_fn`` call per step.
+
+    Returns ``{"task", "metric", "score", "episodes", "returns", "lengths"}`` plus
+    ``"success_rate"`` (percent) and ``"successes"`` on Metaworld, or ``"mean_return"`` on
+    DMControl; ``score`` is the task's metric. ``stop_on_success`` ends a Metaworld episode at its
+    first success step (the success rate is unchanged; returns then cover only the steps run).
+    To evaluate repeatedly (e.g. during training) build a ``PolicyEvaluator`` once instead.
+    """
+    with PolicyEvaluator(task, episodes, seed, num_envs, stop_on_success) as evaluator:
+        return evaluator.run(act_fn)
