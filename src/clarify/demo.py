@@ -67,11 +67,12 @@ def run_demo(out: Path, seeds: int = 1, profile: str = "fast", workers: int = 2)
     return summaries
 
 
-def _mean_std(values: list) -> str:
+def _mean_std(values: list, digits: int = 3) -> str:
     values = [v for v in values if v is not None]
     if not values:
         return "-"
-    return f"{np.mean(values):.3f}" if len(values) == 1 else f"{np.mean(values):.3f}±{np.std(values):.3f}"
+    mean = f"{np.mean(values):.{digits}f}"
+    return mean if len(values) == 1 else f"{mean}±{np.std(values):.{digits}f}"
 
 
 def format_table(summaries: list[dict]) -> str:
@@ -85,7 +86,7 @@ def format_table(summaries: list[dict]) -> str:
             f"{_mean_std([s['labels']['clarity_ratio'] for s in group]):>17}"
             f"{_mean_std([s['reward']['pair_accuracy'] for s in group]):>17}"
             f"{_mean_std([s['reward']['return_spearman'] for s in group]):>19}"
-            f"{_mean_std(success):>15}"
+            f"{_mean_std(success, 1):>15}"
             f"{np.mean([s['wall_time_s'] for s in group]):>9.0f}"
         )
     return "\n".join(rows)
