@@ -13,7 +13,7 @@ def format_summary(summary: dict, root: Path | str) -> str:
     labels, reward, policy = summary["labels"], summary["reward"], summary["policy"]
 
     def num(x, fmt="{:.3f}"):
-        return "-" if x is None else fmt.format(x)
+        return "-" if x is None or x != x else fmt.format(x)  # None or NaN
 
     unit = "%" if policy["metric"] == "success_rate" else ""
     return "\n".join(
