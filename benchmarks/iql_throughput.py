@@ -3,17 +3,20 @@
 Both learners are built by ``clarify.policy.iql.make_learner`` exactly as ``train_iql`` builds
 them and are fed by the same ``TransitionSampler``; the plain one (``ReferenceIQL``: one
 ``nn.Module`` per network, three Adam optimisers, autograd, eager mode) is the reference. After
-a warm-up, timing alternates between the two in short rounds, so both see the same machine load;
-the reported rates are medians over rounds and the ratio is the median of per-round ratios.
+a warm-up (which includes the one-off ``torch.compile`` of the loss kernel), timing alternates
+between the two in short rounds so both see the same machine load; the reported rates are
+medians over rounds and the ratio is the median of per-round ratios.
 
     python benchmarks/iql_throughput.py                  # CPU, 2 threads, Metaworld sizes
     python benchmarks/iql_throughput.py --json           # one JSON line
     python benchmarks/iql_throughput.py --device cuda
-    python benchmarks/iql_throughput.py --compare-learning 2000   # loss curves, same init/batches
+    python benchmarks/iql_throughput.py --compare-learning 2000 [--eval-episodes 20]
 
-``--compare-learning N`` trains the reference, the fast path in fp32 and the fast path in bf16
-(where this CPU has native bf16) from the same initial weights on the same batches of a real
-Metaworld dataset (random and noisy-expert episodes of ``--task``), and prints their loss curves.
+``--compare-learning N`` builds a real Metaworld dataset (random and noisy scripted-expert
+episodes of ``--task``, rewards min-max scaled), trains the reference, the fast path in fp32 and
+(where this CPU has native bf16) in bf16 from the same initial weights on the same batches, plus a
+second reference run on other batches as the yardstick of run-to-run drift, and prints their loss
+curves, their relative deviations from the reference and, optionally, the final policies' scores.
 """
 
 from __future__ import annotations

@@ -21,7 +21,10 @@ def _state_dependent_policy(obs_dim: int, act_dim: int):
 
 def test_metaworld_result_is_well_formed_and_deterministic():
     act = _state_dependent_policy(39, 4)
-    first = evaluate_policy("drawer-open", act, episodes=3, seed=5, num_envs=2)
+    with PolicyEvaluator("drawer-open", episodes=3, seed=5, num_envs=2) as evaluator:
+        first = evaluator.run(act)
+        # The same seed replays the same episodes exactly, also in the reused environments ...
+        assert evaluator.run(act) == first
     assert first["metric"] == "success_rate" and first["task"] == "drawer-open"
     assert first["score"] == first["success_rate"]
     assert 0.0 <= first["success_rate"] <= 100.0
@@ -29,10 +32,6 @@ def test_metaworld_result_is_well_formed_and_deterministic():
     assert first["lengths"] == [500, 500, 500]
     assert all(np.isfinite(first["returns"])) and all(r > 0 for r in first["returns"])
     assert first["success_rate"] == pytest.approx(100.0 * np.mean(first["successes"]))
-    # The same seed replays the same episodes exactly, also with reused environments ...
-    with PolicyEvaluator("drawer-open", episodes=3, seed=5, num_envs=2) as evaluator:
-        assert evaluator.run(act) == first
-        assert evaluator.run(act) == first
     # ... and with another number of envs up to the rounding of batched matmuls in act_fn.
     other = evaluate_policy("drawer-open", act, episodes=3, seed=5, num_envs=3)
     assert other["returns"] == pytest.approx(first["returns"], rel=1e-6)
