@@ -9,7 +9,6 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
-import math
 import textwrap
 import typing
 from functools import lru_cache
@@ -119,6 +118,3 @@ def nest(dotted: dict[str, Any]) -> dict:
         node[leaf] = value
     return out
 
-
-def is_finite_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)

@@ -26,8 +26,6 @@ class SegmentIndex:
         first = np.repeat(episode_starts, counts)
         offset = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
         self.starts = (first + offset).astype(np.int64)
-        self._episode_of_start = np.repeat(np.arange(len(episode_starts)), counts)
-        self._episode_starts = episode_starts
 
     @classmethod
     def of(cls, data, length: int = DEFAULT_SEGMENT_LENGTH) -> "SegmentIndex":
