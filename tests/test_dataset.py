@@ -118,3 +118,11 @@ def test_candidate_pools_are_reproducible():
     b = sample_queries(index, np.random.default_rng(5), 200)
     np.testing.assert_array_equal(a, b)
     assert a.shape == (200, 2) and (a[:, 0] != a[:, 1]).all()
+
+
+def test_a_query_needs_two_segments():
+    from clarify.feedback import sample_queries
+
+    index = SegmentIndex.of(synthetic_dataset(episodes=1, length=50), 50)
+    with pytest.raises(ClarifyError, match="at least 2 distinct segments"):
+        sample_queries(index, np.random.default_rng(0), 3)
