@@ -60,6 +60,15 @@ def _describe(info: dict, path: Path) -> str:
     return "\n".join(lines)
 
 
+def _report(info: dict, path: Path, as_json: bool) -> int:
+    """Print a dataset summary as one JSON object or as text."""
+    if as_json:
+        _print_json(info)
+    else:
+        print(_describe(info, path))
+    return 0
+
+
 def _no_cop_share(dataset, skip_rate: float = 0.5, pairs: int = 2000, seed: int = 0) -> float:
     import numpy as np
 
@@ -93,11 +102,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
     )
     save_dataset(dataset, out)
     info = dataset.info() | {"no_cop_share": _no_cop_share(dataset), "path": str(out)}
-    if args.json:
-        _print_json(info)
-    else:
-        print(_describe(info, out))
-    return 0
+    return _report(info, out, args.json)
 
 
 def cmd_data_import_lire(args: argparse.Namespace) -> int:
@@ -108,11 +113,7 @@ def cmd_data_import_lire(args: argparse.Namespace) -> int:
     out = Path(args.out)
     save_dataset(dataset, out)
     info = dataset.info() | {"path": str(out)}
-    if args.json:
-        _print_json(info)
-    else:
-        print(_describe(info, out))
-    return 0
+    return _report(info, out, args.json)
 
 
 def cmd_data_info(args: argparse.Namespace) -> int:
@@ -121,11 +122,7 @@ def cmd_data_info(args: argparse.Namespace) -> int:
     path = Path(args.file)
     dataset = load_dataset(path)
     info = dataset.info() | {"no_cop_share": _no_cop_share(dataset), "path": str(path)}
-    if args.json:
-        _print_json(info)
-    else:
-        print(_describe(info, path))
-    return 0
+    return _report(info, path, args.json)
 
 
 def cmd_data_render(args: argparse.Namespace) -> int:
@@ -313,6 +310,9 @@ def main(argv: list[str] | None = None) -> int:
     except ClarifyError as exc:
         print(f"clarify: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # output piped into e.g. `head`: not an error of ours
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("clarify: interrupted; re-run the same command to resume", file=sys.stderr)
         return 130

@@ -217,6 +217,7 @@ class Run:
         n_rounds = -(-self.budget // cfg.query_batch)
         from tqdm.auto import tqdm
 
+        quality = None
         bar = tqdm(total=n_rounds, initial=finished_rounds, desc=f"{cfg.method} rounds", disable=not self.progress)
         for round_index in range(finished_rounds, n_rounds):
             t0 = time.time()
@@ -261,7 +262,8 @@ class Run:
         torch.save(self.reward.state_dict(), self.dir.checkpoints / "reward.pt")
         if self.encoder is not None:
             torch.save(self.encoder.state_dict(), self.dir.checkpoints / "encoder.pt")
-        return reward_quality(self.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
+        # The last round already measured the final model; only a resume with no round left must measure.
+        return quality or reward_quality(self.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
 
     def learn_policy(self, rewards: np.ndarray) -> dict:
         cfg, spec = self.config, self.spec

@@ -102,33 +102,36 @@ class RejectionSelector:
         self.config = config
 
     def select(self, context: SelectionContext, rng: np.random.Generator, m: int) -> SelectionResult:
-        pool = sample_queries(context.segments, rng, m * self.config.candidates_per_query)
-        pool_distances = embedding_distances(context, pool)
-        density = self._density(context, pool_distances)
-        accepted = rng.random(len(pool)) < density.acceptance(pool_distances)
+        pool, distances, density = self._pool_and_density(context, rng, m)
+        accepted = rng.random(len(pool)) < density.acceptance(distances)
 
         chosen = np.flatnonzero(accepted)[top_by_disagreement(context, pool[accepted], m)]
         topped_up = max(0, m - len(chosen))
         if topped_up:
             rejected = np.flatnonzero(~accepted)
             chosen = np.concatenate([chosen, rejected[top_by_disagreement(context, pool[rejected], topped_up)]])
-        return SelectionResult(
-            pool[chosen],
-            {
-                "pool_size": len(pool),
-                "accepted_share": float(accepted.mean()),
-                "topped_up": int(topped_up),
-                "selected_mean_distance": float(pool_distances[chosen].mean()),
-                "pool_mean_distance": float(pool_distances.mean()),
-                "density": density.to_dict(),
-            },
-        )
+        metrics = {"accepted_share": float(accepted.mean()), "topped_up": int(topped_up)}
+        return SelectionResult(pool[chosen], metrics | _pool_metrics(pool, distances, chosen, density))
 
-    def _density(self, context: SelectionContext, pool_distances: np.ndarray) -> ClarityDensity:
+    def _pool_and_density(
+        self, context: SelectionContext, rng: np.random.Generator, m: int
+    ) -> tuple[np.ndarray, np.ndarray, ClarityDensity]:
+        """A fresh candidate pool, its embedding distances, and rho estimated from the labels so far."""
+        pool = sample_queries(context.segments, rng, m * self.config.candidates_per_query)
+        distances = embedding_distances(context, pool)
         labelled = embedding_distances(context, context.buffer.queries)
         is_clear = context.buffer.label != NO_COP
-        top = max(float(pool_distances.max(initial=0.0)), float(labelled.max(initial=0.0)))
-        return estimate_clarity_density(labelled, is_clear, top, self.config.n_bins)
+        top = max(float(distances.max(initial=0.0)), float(labelled.max(initial=0.0)))
+        return pool, distances, estimate_clarity_density(labelled, is_clear, top, self.config.n_bins)
+
+
+def _pool_metrics(pool: np.ndarray, distances: np.ndarray, chosen: np.ndarray, density: ClarityDensity) -> dict:
+    return {
+        "pool_size": len(pool),
+        "selected_mean_distance": float(distances[chosen].mean()),
+        "pool_mean_distance": float(distances.mean()),
+        "density": density.to_dict(),
+    }
 
 
 class DensitySelector(RejectionSelector):
@@ -137,18 +140,8 @@ class DensitySelector(RejectionSelector):
     name = "density"
 
     def select(self, context: SelectionContext, rng: np.random.Generator, m: int) -> SelectionResult:
-        pool = sample_queries(context.segments, rng, m * self.config.candidates_per_query)
-        pool_distances = embedding_distances(context, pool)
-        density = self._density(context, pool_distances)
-        clear_share = density.clear_share[density.bin_of(pool_distances)]
+        pool, distances, density = self._pool_and_density(context, rng, m)
+        clear_share = density.clear_share[density.bin_of(distances)]
         # Highest rho_clr first; ties (same bin) broken by a random permutation for diversity.
         chosen = np.lexsort((rng.permutation(len(pool)), -clear_share))[:m]
-        return SelectionResult(
-            pool[chosen],
-            {
-                "pool_size": len(pool),
-                "selected_mean_distance": float(pool_distances[chosen].mean()),
-                "pool_mean_distance": float(pool_distances.mean()),
-                "density": density.to_dict(),
-            },
-        )
+        return SelectionResult(pool[chosen], _pool_metrics(pool, distances, chosen, density))
