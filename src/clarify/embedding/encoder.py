@@ -27,14 +27,18 @@ comes from bf16 autocast (``EncoderConfig.bf16``).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields, replace
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from clarify.errors import ClarifyError
+from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-exported for tests)
+    _ACTIVATIONS,
+    TransformerBlock,
+    dropout,
+    dropout_multiplier,
+)
 
 
 @dataclass
@@ -144,95 +148,6 @@ ENCODER_PROFILES: dict[str, dict] = {
     },
 }
 
-_ACTIVATIONS = {"relu": F.relu, "gelu": lambda x, inplace=False: F.gelu(x)}
-
-
-# ----------------------------------------------------------------------------------------------
-# Dropout with an explicit generator
-
-
-def dropout_multiplier(
-    shape: tuple[int, ...], p: float, generator: torch.Generator | None, device, dtype
-) -> torch.Tensor:
-    """Inverted-dropout multiplier of ``shape`` (0 or 1/(1-p)), drawn from ``generator``.
-
-    Each element uses 16 random bits (four per int64 draw), about 6x faster on CPU than
-    ``bernoulli_``; the drop probability is rounded to a multiple of 2**-16 (0.1 -> 0.100006).
-    A float multiplier (one multiply forward, one backward) measured faster than a bool mask.
-    """
-    numel = math.prod(shape)
-    words = torch.randint(
-        -(2**63), 2**63 - 1, ((numel + 3) // 4,), dtype=torch.int64, device=device, generator=generator
-    )
-    bits = words.view(torch.int16)[:numel].view(shape)
-    drop_count = round(p * 65536)
-    keep = bits >= drop_count - 32768
-    return keep.to(dtype).mul_(65536.0 / (65536 - drop_count))
-
-
-def dropout(x: torch.Tensor, p: float, training: bool, generator: torch.Generator | None) -> torch.Tensor:
-    """Inverted dropout with an explicit generator."""
-    if not training or p == 0.0:
-        return x
-    return x * dropout_multiplier(tuple(x.shape), p, generator, x.device, x.dtype)
-
-
-# ----------------------------------------------------------------------------------------------
-# Transformer
-
-
-class TransformerBlock(nn.Module):
-    """Pre-LayerNorm block: x + Drop(Attn(LN(x))), then x + Drop(FFN(LN(x)))."""
-
-    def __init__(self, config: EncoderConfig, causal: bool):
-        super().__init__()
-        width = config.hidden_dim
-        self.n_heads = config.n_heads
-        self.head_dim = width // config.n_heads
-        self.causal = causal
-        self.p = config.dropout
-        self.act = _ACTIVATIONS[config.activation]
-        self.ln_attn = nn.LayerNorm(width)
-        self.qkv = nn.Linear(width, 3 * width)
-        self.attn_out = nn.Linear(width, width)
-        self.ln_ffn = nn.LayerNorm(width)
-        self.ffn_in = nn.Linear(width, config.ffn_dim)
-        self.ffn_out = nn.Linear(config.ffn_dim, width)
-
-    def attention(self, x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-        n, t, width = x.shape
-        # (n, t, 3 * width) -> three (n, heads, t, head_dim) views of one projection
-        q, k, v = self.qkv(x).view(n, t, 3, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        if self.training and self.p > 0.0:
-            # Attention dropout with our own generator: SDPA's fused dropout would use the global RNG.
-            q, k, v = (y.reshape(n * self.n_heads, t, self.head_dim) for y in (q, k, v))
-            scores = torch.baddbmm(
-                _attention_bias(t, self.causal, x),
-                q,
-                k.transpose(1, 2),
-                beta=1.0 if self.causal else 0.0,
-                alpha=self.head_dim**-0.5,
-            )
-            probs = torch.softmax(scores, dim=-1)
-            probs = dropout(probs, self.p, True, generator)
-            out = torch.bmm(probs, v).view(n, self.n_heads, t, self.head_dim)
-        else:
-            out = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal)
-        return self.attn_out(out.transpose(1, 2).reshape(n, t, width))
-
-    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        x = x + dropout(self.attention(self.ln_attn(x), generator), self.p, self.training, generator)
-        hidden = self.ffn_out(self.act(self.ffn_in(self.ln_ffn(x)), inplace=True))
-        return x + dropout(hidden, self.p, self.training, generator)
-
-
-def _attention_bias(t: int, causal: bool, like: torch.Tensor) -> torch.Tensor:
-    """Additive attention bias broadcast over batch x heads: -inf above the diagonal if causal
-    (ignored, via ``beta=0``, when not)."""
-    if not causal:
-        return like.new_empty(1, 1, 1).expand(1, t, t)
-    return torch.full((t, t), float("-inf"), device=like.device, dtype=like.dtype).triu_(1).unsqueeze(0)
-
 
 class TrajectoryEncoder(nn.Module):
     """BERT-like f_phi: a segment's (state, action, timestep) tokens -> one embedding z."""
@@ -242,7 +157,12 @@ class TrajectoryEncoder(nn.Module):
         self.p = config.dropout
         self.token = nn.Linear(obs_dim + act_dim, config.hidden_dim)
         self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
-        self.blocks = nn.ModuleList(TransformerBlock(config, causal=False) for _ in range(config.n_layers))
+        self.blocks = nn.ModuleList(
+            TransformerBlock(
+                config.hidden_dim, config.n_heads, config.ffn_dim, config.dropout, config.activation, causal=False
+            )
+            for _ in range(config.n_layers)
+        )
         self.ln_final = nn.LayerNorm(config.hidden_dim)
         self.to_z = nn.Linear(config.hidden_dim, config.embedding_dim)
 
@@ -270,7 +190,12 @@ class ActionDecoder(nn.Module):
         self.z_token = nn.Linear(config.embedding_dim, config.hidden_dim)
         self.state_token = nn.Linear(obs_dim, config.hidden_dim)
         self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
-        self.blocks = nn.ModuleList(TransformerBlock(config, causal=True) for _ in range(config.n_layers))
+        self.blocks = nn.ModuleList(
+            TransformerBlock(
+                config.hidden_dim, config.n_heads, config.ffn_dim, config.dropout, config.activation, causal=True
+            )
+            for _ in range(config.n_layers)
+        )
         self.ln_final = nn.LayerNorm(config.hidden_dim)
         self.to_action = nn.Linear(config.hidden_dim, act_dim)
 

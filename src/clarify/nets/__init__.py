@@ -1,0 +1,1 @@
+"""Neural-network building blocks shared by the method rooms (transformer blocks, stacked MLPs)."""
