@@ -22,6 +22,10 @@ class FeedbackProtocol(Protocol):
         """The teacher's answers to the last proposed queries."""
         ...
 
+    def round_metrics(self) -> dict:
+        """Diagnostics of the round so far for ``metrics.jsonl`` (e.g. the selector's accepted share, lists built)."""
+        ...
+
     def training_pairs(self, queries: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pairs the reward model trains on, given every asked query and its answer so far."""
         ...
