@@ -1,0 +1,396 @@
+"""Preference Transformer (Kim et al., ICLR 2023): a non-Markovian reward with preference attention.
+
+Model (``../shared/BASELINES.md`` 1.1-1.3), on a segment sigma = (s_1, a_1, ..., s_H, a_H):
+
+- tokens: ``Linear(a_t) + time(t)`` and ``Linear(s_t) + time(t)`` in the order (a_t, s_t), with t
+  counted from the segment start, then LayerNorm and dropout;
+- a causal (GPT-2 style) pre-LN transformer with ReLU feed-forward blocks (``clarify.nets.transformer``)
+  and a final LayerNorm; x_t is the output at the s_t token (it has seen s_1..s_t and a_1..a_t);
+- the preference-attention layer: ``Linear(x_t) -> (q_t, k_t, r_t)``; alpha = softmax_j(q_i . k_j / sqrt(d))
+  over the whole segment (bidirectional, single head, no dropout); r_t is the per-step reward;
+- the segment score psi(sigma) = (1/H) sum_i sum_j alpha_ij r_j, i.e. ``sum_j w_j r_j`` with
+  ``w_j = mean_i alpha_ij`` (``PreferenceTransformer.forward`` returns w; it sums to one).
+
+This weighted sum is the ONLY score path (BASELINES.md pitfall 1: the original code's default,
+``use_weighted_sum=False``, mean-pooled an MLP head instead). Deliberate differences from the
+original code, each a pitfall of BASELINES.md section 4:
+
+- attention logits are scaled by 1/sqrt(attention_dim) (the original divides by sqrt(1); pitfall 2);
+- AdamW at a constant learning rate (``PTConfig.lr``) instead of warmup-cosine peaking at 10x the
+  nominal rate over a known total (pitfall 9): training here is incremental, one budget per round;
+- every epoch covers every label, the last batch partial but never empty (pitfall 9);
+- states are normalised with the dataset's mean and std (+ eps); the original feeds raw states.
+
+Labels: FIRST -> target (1, 0), SECOND -> (0, 1), EQUAL -> (0.5, 0.5) (soft-target cross-entropy
+on (psi_0, psi_1)); no_cop labels never enter the loss.
+
+Relabelling (BASELINES.md 1.7): the reward of transition t is r_t at the last position of the
+window of H steps (the training segment length, not the original's 25: pitfall 4) ending at t.
+At an episode's first H - 1 steps there is no such window; instead of left-padding, the reward
+is read at position tau = t - episode_start of the episode's first window. Because the
+transformer is causal and r_t depends on x_t only (not on the bidirectional preference
+attention), that output has seen exactly the steps episode_start..t with timesteps 0..tau, i.e.
+it IS the unpadded shorter window ending at t. Windows never cross an episode start; positions
+after the read one may run past an episode end (episodes shorter than H), which a causal model
+never sees. The transformer therefore needs no padding mask.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clarify.data.dataset import TransitionView
+from clarify.data.segments import SegmentIndex
+from clarify.errors import ClarifyError
+from clarify.feedback.labels import Label
+from clarify.nets.transformer import (
+    TransformerBlock,
+    dropout,
+    init_gpt_weights,
+    use_cpu_bf16,
+)
+
+
+@dataclass
+class PTConfig:
+    """Preference Transformer settings; defaults are the CLARIFY paper's appendix table (PT row) where it
+    gives one, otherwise the PT paper's README command (BASELINES.md 1.5)."""
+
+    embed_dim: int = 256
+    """Transformer width D (paper table: embedding dimension 256)."""
+    n_layers: int = 1
+    """Causal transformer blocks (paper table: 1)."""
+    n_heads: int = 4
+    """Attention heads per block (paper table: 4)."""
+    ffn_multiplier: int = 4
+    """Feed-forward width as a multiple of embed_dim (GPT-2's 4)."""
+    attention_dim: int = 256
+    """Query/key width of the preference-attention layer (PT: 256)."""
+    dropout: float = 0.1
+    """Dropout on token embeddings, attention probabilities and residual branches (paper table: 0.1)."""
+    activation: Literal["relu", "gelu"] = "relu"
+    """Feed-forward activation (PT overrides GPT-2's GELU with ReLU; BASELINES.md pitfall 6)."""
+    lr: float = 3e-4
+    """AdamW learning rate, constant (PT's warmup-cosine ran between 1e-4 and a 1e-3 peak; pitfall 9)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (PT: 1e-4)."""
+    batch_size: int = 256
+    """Labelled queries per gradient step (PT: 256)."""
+    epochs: int = 50
+    """Passes over every usable label after each round (as n_reward of the MLP ensemble, Table 9). At M = 50
+    labels per round this is 50 steps after round 1 and 200 after round 20 (1000 labels, batch 256)."""
+    max_segment_length: int = 1000
+    """Size of the timestep table (timesteps count from a segment's start); longer segments are rejected."""
+    state_norm_eps: float = 1e-3
+    """Added to the dataset state std before dividing."""
+    relabel_batch: int = 1024
+    """Windows per forward pass when relabelling (memory only; results do not depend on it)."""
+    bf16: Literal["off", "on", "auto"] = "off"
+    """CPU bf16 autocast for matmuls: "off", "on", or "auto" (on CPUs with AMX-BF16 or AVX512-BF16). Weights,
+    optimizer, losses and the residual stream stay fp32; predictions and relabelling always run in fp32."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "embed_dim",
+            "n_layers",
+            "n_heads",
+            "ffn_multiplier",
+            "attention_dim",
+            "batch_size",
+            "max_segment_length",
+            "relabel_batch",
+        ):
+            if getattr(self, name) < 1:
+                raise ClarifyError(f"pt.{name} must be >= 1, got {getattr(self, name)}")
+        if self.embed_dim % self.n_heads:
+            raise ClarifyError(f"pt.embed_dim {self.embed_dim} is not divisible by pt.n_heads {self.n_heads}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ClarifyError(f"pt.dropout must be in [0, 1), got {self.dropout}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ClarifyError(f"pt.lr must be > 0, got {self.lr}")
+        if not self.weight_decay >= 0:
+            raise ClarifyError(f"pt.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.epochs < 0:
+            raise ClarifyError(f"pt.epochs must be >= 0, got {self.epochs}")
+        if self.activation not in ("relu", "gelu"):
+            raise ClarifyError(f"pt.activation must be 'relu' or 'gelu', got {self.activation!r}")
+        if self.bf16 not in ("off", "on", "auto"):
+            raise ClarifyError(f"pt.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+        if not self.state_norm_eps > 0:
+            raise ClarifyError(f"pt.state_norm_eps must be > 0, got {self.state_norm_eps}")
+
+
+class PreferenceTransformer(nn.Module):
+    """The network: (states, actions) of segments -> per-step reward, preference weights, score."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: PTConfig):
+        super().__init__()
+        width = config.embed_dim
+        self.p = config.dropout
+        self.attention_dim = config.attention_dim
+        self.state_token = nn.Linear(obs_dim, width)
+        self.action_token = nn.Linear(act_dim, width)
+        self.time = nn.Embedding(config.max_segment_length, width)
+        self.ln_embed = nn.LayerNorm(width)
+        self.blocks = nn.ModuleList(
+            TransformerBlock(
+                width, config.n_heads, config.ffn_multiplier * width, config.dropout, config.activation, causal=True
+            )
+            for _ in range(config.n_layers)
+        )
+        self.ln_final = nn.LayerNorm(width)
+        # One projection gives the query, the key and the per-step reward (PT's 2 * 256 + 1 outputs).
+        self.preference_head = nn.Linear(width, 2 * config.attention_dim + 1)
+
+    def step_features(
+        self, states: torch.Tensor, actions: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """x_t ``(n, H, D)``: the causal transformer's output at each s_t token."""
+        n, horizon, _ = states.shape
+        time = self.time(torch.arange(horizon, device=states.device))
+        tokens = torch.stack([self.action_token(actions) + time, self.state_token(states) + time], dim=2)
+        x = dropout(self.ln_embed(tokens.reshape(n, 2 * horizon, -1)), self.p, self.training, generator)
+        for block in self.blocks:
+            x = block(x, generator)
+        return self.ln_final(x[:, 1::2])
+
+    def step_rewards(self, features: torch.Tensor) -> torch.Tensor:
+        """r_t ``(n, H)`` from x_t (the reward IQL gets; depends on steps <= t only)."""
+        return F.linear(features, self.preference_head.weight[-1:], self.preference_head.bias[-1:]).squeeze(-1)
+
+    def forward(
+        self, states: torch.Tensor, actions: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``states (n, H, obs)``, ``actions (n, H, act)`` -> ``(rewards (n, H), weights (n, H), scores (n,))``.
+
+        ``weights_j = (1/H) sum_i alpha_ij`` (each row sums to one) and ``scores = sum_j weights_j rewards_j``.
+        """
+        features = self.step_features(states, actions, generator)
+        head = self.preference_head(features).float()
+        query, key = head[..., : self.attention_dim], head[..., self.attention_dim : 2 * self.attention_dim]
+        rewards = head[..., -1]
+        alpha = torch.softmax(query @ key.transpose(1, 2) * self.attention_dim**-0.5, dim=-1)  # (n, H, H)
+        weights = alpha.mean(dim=1)
+        return rewards, weights, (weights * rewards).sum(dim=-1)
+
+
+def preference_cross_entropy(scores0: torch.Tensor, scores1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Mean soft-target cross-entropy of softmax(psi_0, psi_1) (BASELINES.md 1.4).
+
+    ``labels``: FIRST, SECOND or EQUAL (0.5/0.5); the caller removes no_cop.
+    """
+    log_p = F.log_softmax(torch.stack([scores0, scores1], dim=-1), dim=-1)
+    target_second = torch.where(labels == Label.EQUAL, 0.5, (labels == Label.SECOND).to(log_p.dtype))
+    return -((1 - target_second) * log_p[..., 0] + target_second * log_p[..., 1]).mean()
+
+
+class PTRewardModel:
+    """PT as a ``clarify.reward.base.RewardModel``: ``PTRewardModel(view, segments, config, device=, seed=)``."""
+
+    def __init__(
+        self,
+        view: TransitionView,
+        segments: SegmentIndex,
+        config: PTConfig | None = None,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ):
+        self.config = config = config or PTConfig()
+        if segments.length > config.max_segment_length:
+            raise ClarifyError(
+                f"pt: segments have length {segments.length}, pt.max_segment_length is {config.max_segment_length}"
+            )
+        self.segments = segments
+        self.horizon = segments.length
+        self.device = torch.device(device)
+        self.steps_done = 0
+
+        observations = np.asarray(view.observations, np.float64)
+        self.state_mean = observations.mean(axis=0).astype(np.float32)
+        self.state_std = (observations.std(axis=0) + config.state_norm_eps).astype(np.float32)
+        states = (np.asarray(view.observations, np.float32) - self.state_mean) / self.state_std
+        self._states = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+        self._actions = torch.as_tensor(np.asarray(view.actions, np.float32), device=self.device)
+        self._offsets = torch.arange(self.horizon, device=self.device)
+        self._episode_starts = np.asarray(view.episode_starts, np.int64)
+        self._episode_lengths = np.asarray(view.episode_lengths, np.int64)
+
+        self.np_rng = np.random.default_rng(seed)
+        init_generator = torch.Generator().manual_seed(seed)  # CPU init: the same weights on any device
+        with torch.device("meta"):
+            self.model = PreferenceTransformer(view.observations.shape[1], view.actions.shape[1], config)
+        self.model.to_empty(device="cpu")
+        for module in self.model.modules():
+            init_gpt_weights(module, init_generator)
+        self.model.to(self.device)
+        self.dropout_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay, **fused
+        )
+        self.use_bf16 = use_cpu_bf16(config.bf16, self.device)
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _gather(self, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rows = starts[:, None] + self._offsets
+        return self._states[rows], self._actions[rows]
+
+    def _autocast(self):
+        if self.use_bf16 and self.model.training:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _check_starts(self, starts: np.ndarray) -> None:
+        valid = np.isin(starts, self.segments.starts)
+        if not valid.all():
+            raise ClarifyError(f"pt: {int(starts[~valid][0])} is not a valid segment start for this dataset")
+
+    # -- RewardModel ---------------------------------------------------------------------------
+
+    def train(self, queries: np.ndarray, labels: np.ndarray) -> dict[str, float]:
+        """``config.epochs`` shuffled passes over every FIRST / SECOND / EQUAL label (no_cop ignored)."""
+        queries = np.asarray(queries, np.int64).reshape(-1, 2)
+        labels = np.asarray(labels).reshape(-1)
+        if len(queries) != len(labels):
+            raise ClarifyError(f"pt: {len(queries)} queries but {len(labels)} labels")
+        known = np.isin(labels, [int(label) for label in Label])
+        if not known.all():
+            raise ClarifyError(f"pt: unknown label value(s) {sorted(set(labels[~known].tolist()))}")
+        self._check_starts(queries.reshape(-1))
+        usable = labels != Label.NO_COP
+        n = int(usable.sum())
+        metrics = {"reward_loss": float("nan"), "reward_train_accuracy": float("nan"), "reward_labels_used": n}
+        if n == 0 or self.config.epochs == 0:
+            return metrics
+        pairs = torch.as_tensor(queries[usable], device=self.device)
+        targets = torch.as_tensor(labels[usable].astype(np.int64), device=self.device)
+        batch = self.config.batch_size
+        self.model.train()
+        epoch_loss = torch.zeros((), device=self.device)
+        for _ in range(self.config.epochs):
+            order = torch.as_tensor(self.np_rng.permutation(n), device=self.device)
+            epoch_loss = torch.zeros((), device=self.device)
+            for begin in range(0, n, batch):
+                idx = order[begin : begin + batch]
+                loss = self._loss(pairs[idx], targets[idx])
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                self.steps_done += 1
+                epoch_loss += loss.detach() * len(idx)
+        metrics["reward_loss"] = float(epoch_loss) / n
+        metrics["reward_train_accuracy"] = self.accuracy(queries, labels)
+        return metrics
+
+    def _loss(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of one batch; both segments of every pair go through the model in one pass."""
+        states, actions = self._gather(pairs.T.reshape(-1))
+        with self._autocast():
+            _, _, scores = self.model(states, actions, self.dropout_generator)
+        scores0, scores1 = scores.float().view(2, -1)
+        return preference_cross_entropy(scores0, scores1, targets)
+
+    @torch.no_grad()
+    def accuracy(self, queries: np.ndarray, labels: np.ndarray) -> float:
+        """Fraction of the FIRST / SECOND labels whose preferred segment gets the higher score."""
+        strict = (labels == Label.FIRST) | (labels == Label.SECOND)
+        if not strict.any():
+            return float("nan")
+        scores = self.predict_segment_returns(np.asarray(queries)[strict].reshape(-1)).reshape(-1, 2)
+        return float(((scores[:, 1] > scores[:, 0]) == (labels[strict] == Label.SECOND)).mean())
+
+    @torch.no_grad()
+    def segment_outputs(self, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eval-mode ``(rewards (n, H), weights (n, H), scores (n,))`` of the segments at ``starts`` (fp32)."""
+        starts = np.asarray(starts, np.int64).reshape(-1)
+        self._check_starts(starts)
+        was_training = self.model.training
+        self.model.eval()
+        outputs: list[list[torch.Tensor]] = [[], [], []]
+        for begin in range(0, len(starts), self.config.relabel_batch):
+            chunk = torch.as_tensor(starts[begin : begin + self.config.relabel_batch], device=self.device)
+            for out, value in zip(outputs, self.model(*self._gather(chunk))):
+                out.append(value.cpu())
+        self.model.train(was_training)
+        if not len(starts):
+            return (
+                np.zeros((0, self.horizon), np.float32),
+                np.zeros((0, self.horizon), np.float32),
+                np.zeros(0, np.float32),
+            )
+        rewards, weights, scores = (torch.cat(out).numpy() for out in outputs)
+        return rewards, weights, scores
+
+    def predict_segment_returns(self, starts: np.ndarray) -> np.ndarray:
+        """psi of each segment (eval mode): the preference-weighted mean of its per-step rewards."""
+        return self.segment_outputs(starts)[2]
+
+    def disagreement(self, queries: np.ndarray) -> np.ndarray:
+        raise ClarifyError("pt has no ensemble; use a uniform selector")
+
+    def relabel_windows(self) -> tuple[np.ndarray, np.ndarray]:
+        """For every transition t: the start of the window whose output at ``position[t]`` is r_t, and that
+        position. Full windows end at t; an episode's first H - 1 steps use the episode's first window."""
+        n = int(self._episode_lengths.sum())
+        t = np.arange(n, dtype=np.int64)
+        episode_start = np.repeat(self._episode_starts, self._episode_lengths)
+        offset = t - episode_start
+        window_start = np.where(offset >= self.horizon - 1, t - (self.horizon - 1), episode_start)
+        return window_start, t - window_start
+
+    @torch.no_grad()
+    def relabel(self) -> np.ndarray:
+        """Reward ``(N,)`` of every transition: r_t at the last step of the H-step window ending at t (fp32)."""
+        window_start, position = self.relabel_windows()
+        # One forward per distinct window: all of an episode's first H steps share its first window.
+        unique_starts, which = np.unique(window_start, return_inverse=True)
+        last_row = len(self._states) - 1
+        was_training = self.model.training
+        self.model.eval()
+        rewards = []
+        for begin in range(0, len(unique_starts), self.config.relabel_batch):
+            chunk = torch.as_tensor(unique_starts[begin : begin + self.config.relabel_batch], device=self.device)
+            # Rows past the dataset's end only occur after the read position (short last episode): never seen.
+            rows = (chunk[:, None] + self._offsets).clamp_(max=last_row)
+            features = self.model.step_features(self._states[rows], self._actions[rows])
+            rewards.append(self.model.step_rewards(features).cpu())
+        self.model.train(was_training)
+        per_window = torch.cat(rewards).numpy() if rewards else np.zeros((0, self.horizon), np.float32)
+        return per_window[which.reshape(-1), position].astype(np.float32)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """A snapshot for resuming (tensors and plain values only: ``torch.load(weights_only=True)`` reads it)."""
+        return {
+            "model": copy.deepcopy(self.model.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "state_mean": torch.from_numpy(self.state_mean.copy()),
+            "state_std": torch.from_numpy(self.state_std.copy()),
+            "config": asdict(self.config),
+            "steps_done": self.steps_done,
+            "np_rng": self.np_rng.bit_generator.state,
+            "dropout_generator": self.dropout_generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["config"] != asdict(self.config):
+            raise ClarifyError("pt: checkpoint was written with a different PTConfig")
+        mean, std = np.asarray(state["state_mean"]), np.asarray(state["state_std"])
+        if not (np.allclose(mean, self.state_mean) and np.allclose(std, self.state_std)):
+            raise ClarifyError("pt: checkpoint's state normalisation does not match this dataset")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.steps_done = int(state["steps_done"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+        self.dropout_generator.set_state(state["dropout_generator"])
