@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clarify.runs import RunDir
+from clarify.errors import ClarifyError
+from clarify.runs import RunDir, atomic_write, load_torch, os_error
 
 
 def format_summary(summary: dict, root: Path | str) -> str:
@@ -40,20 +41,37 @@ def _plt():
     return plt
 
 
+def _has(record: dict, *keys: str) -> bool:
+    return all(record.get(key) is not None for key in keys)
+
+
 def plot_run(root: str | Path) -> list[Path]:
-    """(Re)draw a run's figures into ``figures/``; returns the files written."""
+    """(Re)draw a run's figures into ``figures/``; returns the files written.
+
+    Reads metrics.jsonl (a partial last line or a malformed record is skipped with a warning) and,
+    when present, summary.json and the encoder checkpoint. A path that is not a run directory is
+    a ClarifyError, and nothing is created there.
+    """
     run = RunDir(root)
-    run.figures.mkdir(parents=True, exist_ok=True)
-    plt = _plt()
+    for required in (run.metrics, run.config):
+        if not required.is_file():
+            raise ClarifyError(f"{run.root}: not a run directory (no {required.name})")
     events = run.read_metrics()
-    rounds = [e for e in events if e["event"] == "round"]
-    evals = [e for e in events if e["event"] == "eval"]
+    # Records from an older version, or cut by hand, may lack fields: plot what is complete.
+    rounds = [e for e in events if e.get("event") == "round" and _has(e, "labels_total", "clarity_ratio")]
+    evals = [e for e in events if e.get("event") == "eval" and _has(e, "step", "score")]
+    try:
+        run.figures.mkdir(exist_ok=True)
+    except OSError as error:
+        raise os_error(run.figures, error) from None
+    plt = _plt()
     written: list[Path] = []
 
     if rounds:
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
         x = [e["labels_total"] for e in rounds]
-        ax[0].plot(x, [e["batch_clarity_ratio"] for e in rounds], "o-", label="selected batch")
+        batch = [e.get("batch_clarity_ratio") for e in rounds]
+        ax[0].plot(x, [np.nan if b is None else b for b in batch], "o-", label="selected batch")
         ax[0].plot(x, [e["clarity_ratio"] for e in rounds], "s--", label="all labels so far")
         ax[0].set(xlabel="labels", ylabel="clarity ratio", ylim=(0, 1.02), title="Query clarity per round")
         ax[0].legend()
@@ -66,16 +84,16 @@ def plot_run(root: str | Path) -> list[Path]:
         fig.tight_layout()
         written.append(_save(fig, run.figures / "feedback.png", plt))
 
-    density_rounds = [e for e in rounds if isinstance(e.get("selection"), dict) and "density" in e["selection"]]
+    density_rounds = [(e, d) for e in rounds if (d := _density_record(e)) is not None]
     if density_rounds:
-        last = density_rounds[-1]
-        density = last["selection"]["density"]
+        last, density = density_rounds[-1]
         edges = np.asarray(density["edges"][:-1], float)
         width = edges[1] - edges[0] if len(edges) > 1 else 1.0
         fig, ax = plt.subplots(figsize=(5.5, 3.2))
         ax.bar(edges, density["clear_counts"], width=width, align="edge", alpha=0.6, label="clear pairs")
         ax.bar(edges, density["no_cop_counts"], width=width, align="edge", alpha=0.6, label="no_cop pairs")
-        ax.set(xlabel="embedding distance", ylabel="labelled queries", title=f"Round {last['round']}: distances")
+        title = f"Round {last.get('round', '?')}: distances"
+        ax.set(xlabel="embedding distance", ylabel="labelled queries", title=title)
         twin = ax.twinx()
         twin.step(edges + width / 2, density["rho"], where="mid", color="k", label="rho")
         twin.set_ylabel("rho (acceptance density)")
@@ -86,7 +104,7 @@ def plot_run(root: str | Path) -> list[Path]:
     if evals:
         fig, ax = plt.subplots(figsize=(5, 3.2))
         ax.plot([e["step"] for e in evals], [e["score"] for e in evals], "o-")
-        metric = run.read_summary()["policy"]["metric"] if run.is_finished() else "score"
+        metric = _policy_metric(run)
         ax.set(xlabel="IQL updates", ylabel=metric, title="Policy evaluation")
         fig.tight_layout()
         written.append(_save(fig, run.figures / "policy_curve.png", plt))
@@ -98,13 +116,12 @@ def plot_run(root: str | Path) -> list[Path]:
 
 def plot_embedding(run: RunDir, plt=None, n_segments: int = 1000) -> Path:
     """t-SNE of segment embeddings coloured by normalised true return (the paper's Figure 4)."""
-    import torch
     from sklearn.manifold import TSNE
 
     from clarify.data.io import load_dataset
     from clarify.data.segments import SegmentIndex
     from clarify.embedding.trainer import EncoderTrainer
-    from clarify.settings import from_dict
+    from clarify.configs import from_dict
 
     plt = plt or _plt()
     stored = run.read_config()
@@ -112,7 +129,7 @@ def plot_embedding(run: RunDir, plt=None, n_segments: int = 1000) -> Path:
     dataset = load_dataset(stored["dataset"])
     segments = SegmentIndex.of(dataset, config.segment_length)
     encoder = EncoderTrainer(dataset.view(), segments, config.encoder, device="cpu", seed=config.seed)
-    encoder.load_state_dict(torch.load(run.checkpoints / "encoder.pt", map_location="cpu", weights_only=False))
+    encoder.load_state_dict(load_torch(run.checkpoints / "encoder.pt"))
     starts = segments.sample(np.random.default_rng(config.seed), n_segments)
     z = encoder.embed(starts)
     returns = segments.segment_sums(dataset.rewards, starts)
@@ -126,7 +143,29 @@ def plot_embedding(run: RunDir, plt=None, n_segments: int = 1000) -> Path:
     return _save(fig, run.figures / "embedding_tsne.png", plt)
 
 
+def _density_record(round_record: dict) -> dict | None:
+    selection = round_record.get("selection")
+    density = selection.get("density") if isinstance(selection, dict) else None
+    keys = ("edges", "clear_counts", "no_cop_counts", "rho")
+    if not isinstance(density, dict) or not all(isinstance(density.get(k), list) for k in keys):
+        return None
+    return density
+
+
+def _policy_metric(run: RunDir) -> str:
+    """The y-axis label: the summary's metric name when the run has finished, else "score"."""
+    if not run.summary.is_file():
+        return "score"
+    try:
+        policy = run.read_summary().get("policy")
+    except ClarifyError:  # a corrupt summary only costs the axis its name
+        return "score"
+    return str(policy.get("metric", "score")) if isinstance(policy, dict) else "score"
+
+
 def _save(fig, path: Path, plt) -> Path:
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
+    finally:
+        plt.close(fig)
     return path
