@@ -1,0 +1,590 @@
+"""OPPO (Kang et al., ICML 2023): offline preference-guided policy optimisation, learnt from the run's labels.
+
+No reward model and no IQL: a hindsight encoder z = I_theta(tau) maps a trajectory segment to an
+embedding, a z-conditioned policy pi(a | s, z) must reproduce the segment's actions from z (the
+hindsight-information-matching objective), a triplet loss arranges z-space by preference around a
+learned optimal embedding z*, and the policy is finally played conditioned on z*
+(``../shared/BASELINES.md`` section 2).
+
+Networks (all on ``clarify.nets.transformer``; pre-LN, ReLU, dropout from an explicit generator):
+
+- encoder: tokens ``Linear(s_t) + time(t)``, ``Linear(a_t) + time(t)`` (state first, absolute
+  in-episode timesteps), LayerNorm, dropout, bidirectional blocks, final LayerNorm, the MEAN over
+  the segment's tokens (the original sums, which scales with K: pitfall 3), ``Linear -> z``;
+- policy: tokens ``(z, s_t, a_t)`` per step, each ``Linear + time(t)``, the same z repeated at
+  EVERY step, causal blocks, final LayerNorm, ``a_t = tanh(Linear(h at the s_t token))``.
+
+One update (BASELINES.md 2.4, the scripted variant's losses on this project's budget):
+
+1. ``recon_batch_size`` random dataset segments of K steps give L_rec = MSE(pi(s, z(tau)), a) and
+   ``batch_size`` labelled pairs, drawn with replacement from the FIRST / SECOND answers of the
+   run (no_cop and EQUAL are not triplets), give L_pref = mean max(0, |z* - z+| - |z* - z-| + 1);
+   L_norm = mean (|z| - 1)^2 over every embedding of the step;
+2. encoder and policy: minimise L_rec + alpha L_pref (z* detached) + beta L_norm, gradient norms
+   clipped separately, AdamW each, the policy with OPPO's linear learning-rate warmup;
+3. z*: recompute z+ and z- with the updated encoder (no gradient, still in train mode) and take an
+   AdamW step on L_pref with respect to z* only.
+
+Deliberate differences from the original code: supervision is the budgeted labels only (issue
+10.4; the original regenerates labels every step: pitfall 2); at evaluation z* conditions every
+context position exactly as z did in training (the original left-pads z with zeros: pitfall 1);
+an episode's first K - 1 steps play with the shorter context of the steps so far (the causal
+policy then computes exactly what it computed on a training segment starting at an episode start).
+
+Evaluation: ``OPPOPolicy.act`` keeps, for every env of the evaluator's batch, the last K states and
+actions. ``PolicyEvaluator`` does not say when an episode starts, so ``act`` infers it: a new batch
+size starts every row afresh, and a row whose counter reached the task's horizon starts again
+(every env of a task runs exactly ``horizon`` steps unless ``stop_on_success``); an evaluator that
+knows better can call ``begin_episodes(rows)``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clarify.data.dataset import TransitionView
+from clarify.data.segments import SegmentIndex
+from clarify.errors import ClarifyError
+from clarify.feedback.labels import Label
+from clarify.nets.transformer import TransformerBlock, dropout, init_gpt_weights, use_cpu_bf16
+from clarify.policy.base import Evaluate, PolicyResult
+from clarify.tasks import get_task
+
+LOSS_NAMES = ("loss", "recon", "pref", "norm", "z_star_pref")
+
+
+@dataclass
+class OPPOConfig:
+    """OPPO settings; defaults are the CLARIFY paper's appendix table (OPPO row) where it gives one,
+    otherwise OPPO's code (BASELINES.md 2.2-2.5)."""
+
+    embedding_dim: int = 16
+    """Dimension of z and z* (paper table: embedding dimension 16; OPPO's human-label variant)."""
+    hidden_dim: int = 128
+    """Transformer width of encoder and policy (OPPO's code: 128; the paper's table does not list it)."""
+    n_layers: int = 4
+    """Blocks in the encoder, and again in the policy (paper table: 4)."""
+    n_heads: int = 4
+    """Attention heads per block (paper table: 4)."""
+    ffn_multiplier: int = 4
+    """Feed-forward width as a multiple of hidden_dim (OPPO's 512 = 4 x 128)."""
+    context_length: int = 50
+    """K: steps of a reconstruction segment and of the policy's context at evaluation (paper table: 50)."""
+    max_timestep: int = 1000
+    """Size of the absolute-timestep table; datasets with longer episodes are rejected."""
+    dropout: float = 0.1
+    """Dropout on token embeddings, attention probabilities and residual branches (paper table: 0.1)."""
+    activation: Literal["relu", "gelu"] = "relu"
+    """Feed-forward activation (paper table: ReLU)."""
+    lr: float = 1e-4
+    """AdamW learning rate of encoder and policy (paper table: 1e-4)."""
+    z_star_lr: float = 1e-3
+    """AdamW learning rate of z* (paper table: 1e-3)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay of encoder, policy and z* (paper table: 1e-4; OPPO decays z* too)."""
+    grad_clip: float = 0.25
+    """Max gradient norm, applied to the encoder and to the policy separately (paper table: 0.25)."""
+    warmup_steps: int = 10000
+    """Linear warmup of the policy's learning rate over this many updates (OPPO's only schedule)."""
+    alpha: float = 0.5
+    """Weight of L_pref in the encoder/policy loss (paper table: alpha 0.5; OPPO's pref_loss_ratio)."""
+    beta: float = 0.1
+    """Weight of L_norm (paper table: beta 0.1; OPPO's phi_norm_loss_ratio)."""
+    margin: float = 1.0
+    """Triplet loss margin (paper table: 1)."""
+    z_star_init_std: float = 1.0
+    """z* is initialised N(0, std^2) (OPPO's human-label variant: 1; the scripted one uses 2)."""
+    batch_size: int = 256
+    """Labelled pairs per update, drawn with replacement from the run's clear answers (paper table: 256)."""
+    recon_batch_size: int = 256
+    """Random dataset segments of K steps per update for L_rec (as the encoder's recon batch)."""
+    num_updates: int = 100000
+    """Updates in all (OPPO: 100 iterations x 1000 steps)."""
+    eval_every: int = 5000
+    """Evaluate (and checkpoint) every this many updates and after the last (the paper's IQL protocol)."""
+    state_norm_eps: float = 1e-3
+    """Added to the dataset state std before dividing."""
+    bf16: Literal["off", "on", "auto"] = "off"
+    """CPU bf16 autocast for matmuls in training: "off", "on", or "auto" (CPUs with AMX-BF16 or AVX512-BF16).
+    Weights, optimizers, losses and the residual stream stay fp32; evaluation runs in fp32."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "embedding_dim",
+            "hidden_dim",
+            "n_layers",
+            "n_heads",
+            "ffn_multiplier",
+            "context_length",
+            "max_timestep",
+            "batch_size",
+            "recon_batch_size",
+            "num_updates",
+            "eval_every",
+        ):
+            if getattr(self, name) < 1:
+                raise ClarifyError(f"oppo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidden_dim % self.n_heads:
+            raise ClarifyError(f"oppo.hidden_dim {self.hidden_dim} is not divisible by oppo.n_heads {self.n_heads}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ClarifyError(f"oppo.dropout must be in [0, 1), got {self.dropout}")
+        for name in ("lr", "z_star_lr", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ClarifyError(f"oppo.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("weight_decay", "alpha", "beta", "margin", "z_star_init_std", "warmup_steps"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ClarifyError(f"oppo.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.state_norm_eps > 0:
+            raise ClarifyError(f"oppo.state_norm_eps must be > 0, got {self.state_norm_eps}")
+        if self.activation not in ("relu", "gelu"):
+            raise ClarifyError(f"oppo.activation must be 'relu' or 'gelu', got {self.activation!r}")
+        if self.bf16 not in ("off", "on", "auto"):
+            raise ClarifyError(f"oppo.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses
+
+
+def triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float) -> torch.Tensor:
+    """Mean of max(0, |anchor - positive|_2 - |anchor - negative|_2 + margin); 0 for an empty batch.
+
+    ``anchor`` (z*) may be ``(dim,)`` (broadcast) or ``(n, dim)``.
+    """
+    if len(positive) == 0:
+        return positive.new_zeros(())
+    closer = torch.linalg.vector_norm(anchor - positive, dim=-1)
+    farther = torch.linalg.vector_norm(anchor - negative, dim=-1)
+    return F.relu(closer - farther + margin).mean()
+
+
+def norm_loss(z: torch.Tensor) -> torch.Tensor:
+    """Mean of (|z|_2 - 1)^2: keeps embeddings near the unit sphere (OPPO's phi-norm loss)."""
+    return (torch.linalg.vector_norm(z, dim=-1) - 1.0).square().mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+
+
+def _blocks(config: OPPOConfig, causal: bool) -> nn.ModuleList:
+    width = config.hidden_dim
+    return nn.ModuleList(
+        TransformerBlock(
+            width, config.n_heads, config.ffn_multiplier * width, config.dropout, config.activation, causal
+        )
+        for _ in range(config.n_layers)
+    )
+
+
+class HindsightEncoder(nn.Module):
+    """I_theta, BERT-like: a segment's (s_t, a_t) tokens with absolute timesteps -> z ``(n, embedding_dim)``."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: OPPOConfig):
+        super().__init__()
+        self.p = config.dropout
+        self.state_token = nn.Linear(obs_dim, config.hidden_dim)
+        self.action_token = nn.Linear(act_dim, config.hidden_dim)
+        self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
+        self.ln_embed = nn.LayerNorm(config.hidden_dim)
+        self.blocks = _blocks(config, causal=False)
+        self.ln_final = nn.LayerNorm(config.hidden_dim)
+        self.to_z = nn.Linear(config.hidden_dim, config.embedding_dim)
+
+    def forward(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        n, length, _ = states.shape
+        time = self.time(timesteps)
+        tokens = torch.stack([self.state_token(states) + time, self.action_token(actions) + time], dim=2)
+        x = dropout(self.ln_embed(tokens.reshape(n, 2 * length, -1)), self.p, self.training, generator)
+        for block in self.blocks:
+            x = block(x, generator)
+        return self.to_z(self.ln_final(x).mean(dim=1))
+
+
+class ConditionedPolicy(nn.Module):
+    """The DT-like policy: tokens (z, s_t, a_t) per step, causal; a_t is read at the s_t token (it sees z,
+    s_1..s_t and a_1..a_{t-1}, never a_t)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: OPPOConfig):
+        super().__init__()
+        self.p = config.dropout
+        self.z_token = nn.Linear(config.embedding_dim, config.hidden_dim)
+        self.state_token = nn.Linear(obs_dim, config.hidden_dim)
+        self.action_token = nn.Linear(act_dim, config.hidden_dim)
+        self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
+        self.ln_embed = nn.LayerNorm(config.hidden_dim)
+        self.blocks = _blocks(config, causal=True)
+        self.ln_final = nn.LayerNorm(config.hidden_dim)
+        self.to_action = nn.Linear(config.hidden_dim, act_dim)
+
+    def forward(
+        self,
+        z: torch.Tensor,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """``z (n, emb)`` or ``(emb,)`` (one z for all), ``states (n, K, obs)``, ``actions (n, K, act)``,
+        ``timesteps (n, K)`` -> predicted actions ``(n, K, act)``."""
+        n, length, _ = states.shape
+        time = self.time(timesteps)
+        z_tokens = self.z_token(z).expand(n, -1).unsqueeze(1) + time  # the same z at every step
+        tokens = torch.stack([z_tokens, self.state_token(states) + time, self.action_token(actions) + time], dim=2)
+        x = dropout(self.ln_embed(tokens.reshape(n, 3 * length, -1)), self.p, self.training, generator)
+        for block in self.blocks:
+            x = block(x, generator)
+        return torch.tanh(self.to_action(self.ln_final(x[:, 1::3])))
+
+
+# ----------------------------------------------------------------------------------------------
+# The policy played at evaluation
+
+
+class OPPOPolicy:
+    """pi(a | s, z*) with a per-env context of the last K steps (see the module docstring on episode starts)."""
+
+    def __init__(
+        self,
+        policy: ConditionedPolicy,
+        z_star: torch.Tensor,
+        state_mean: np.ndarray,
+        state_std: np.ndarray,
+        context_length: int,
+        horizon: int,
+        max_timestep: int,
+    ):
+        self.policy = policy
+        self.z_star = z_star
+        self.state_mean, self.state_std = state_mean, state_std
+        self.context_length, self.horizon, self.max_timestep = context_length, horizon, max_timestep
+        self.device = z_star.device
+        self.obs_dim = policy.state_token.in_features
+        self.act_dim = policy.to_action.out_features
+        self._reset_all(0)
+
+    def _reset_all(self, n: int) -> None:
+        k = self.context_length
+        self._states = torch.zeros(n, k, self.obs_dim, device=self.device)
+        self._actions = torch.zeros(n, k, self.act_dim, device=self.device)
+        self._timesteps = torch.zeros(n, k, dtype=torch.int64, device=self.device)
+        self._steps = np.zeros(n, np.int64)  # steps played in each row's current episode
+
+    def reset(self) -> None:
+        """Forget every context (the next ``act`` starts new episodes)."""
+        self._reset_all(0)
+
+    def begin_episodes(self, rows: np.ndarray) -> None:
+        """Rows of the next ``act`` batch that start a new episode (for evaluators that know)."""
+        self._steps[np.asarray(rows)] = 0
+
+    @torch.no_grad()
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        """Deterministic actions ``(n, act_dim)`` for one observation per env; updates each env's context."""
+        observations = np.asarray(observations, np.float32)
+        n = len(observations)
+        if n != len(self._steps):
+            self._reset_all(n)
+        self._steps[self._steps >= self.horizon] = 0
+        steps = torch.as_tensor(self._steps, device=self.device)
+        k = self.context_length
+        full = steps >= k
+        if bool(full.any()):  # slide the window of rows that already hold K steps
+            for buffer in (self._states, self._actions, self._timesteps):
+                buffer[full] = buffer[full].roll(-1, dims=1)
+        position = steps.clamp(max=k - 1)
+        rows = torch.arange(n, device=self.device)
+        if bool((steps == 0).any()):  # a new episode: forget the old context
+            fresh = steps == 0
+            self._states[fresh] = 0.0
+            self._actions[fresh] = 0.0
+            self._timesteps[fresh] = 0
+        normalized = (observations - self.state_mean) / self.state_std
+        self._states[rows, position] = torch.as_tensor(normalized, device=self.device)
+        self._actions[rows, position] = 0.0  # a_t is not seen by the s_t token (causal), any value works
+        self._timesteps[rows, position] = steps.clamp(max=self.max_timestep - 1)
+        was_training = self.policy.training
+        self.policy.eval()
+        predicted = self.policy(self.z_star, self._states, self._actions, self._timesteps)
+        self.policy.train(was_training)
+        actions = predicted[rows, position]
+        self._actions[rows, position] = actions
+        self._steps += 1
+        return actions.float().cpu().numpy()
+
+    __call__ = act
+
+    def state_dict(self) -> dict:
+        return {
+            "policy": copy.deepcopy(self.policy.state_dict()),
+            "z_star": self.z_star.detach().clone(),
+            "state_mean": torch.from_numpy(np.asarray(self.state_mean).copy()),
+            "state_std": torch.from_numpy(np.asarray(self.state_std).copy()),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# The learner
+
+
+class OPPOLearner:
+    """OPPO as a ``clarify.policy.base.PolicyLearner``: ``OPPOLearner(view, segments, config, device=, seed=)``.
+
+    ``segments`` is the run's SegmentIndex (the labelled queries' starts); reconstruction segments
+    of ``config.context_length`` steps are drawn from the view itself.
+    """
+
+    def __init__(
+        self,
+        view: TransitionView,
+        segments: SegmentIndex,
+        config: OPPOConfig | None = None,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ):
+        self.config = config = config or OPPOConfig()
+        self.segments = segments
+        self.recon_segments = SegmentIndex.of(view, config.context_length)
+        self.device = torch.device(device)
+        self.seed = seed
+        self.horizon = get_task(view.task).horizon
+        timesteps = view.timesteps
+        if int(timesteps.max()) >= config.max_timestep:
+            raise ClarifyError(
+                f"oppo: episodes reach timestep {int(timesteps.max())}, but oppo.max_timestep is {config.max_timestep}"
+            )
+
+        observations = np.asarray(view.observations, np.float64)
+        self.state_mean = observations.mean(axis=0).astype(np.float32)
+        self.state_std = (observations.std(axis=0) + config.state_norm_eps).astype(np.float32)
+        states = (np.asarray(view.observations, np.float32) - self.state_mean) / self.state_std
+        self._states = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+        self._actions = torch.as_tensor(np.asarray(view.actions, np.float32), device=self.device)
+        self._timesteps = torch.as_tensor(timesteps, dtype=torch.int64, device=self.device)
+        obs_dim, act_dim = view.observations.shape[1], view.actions.shape[1]
+
+        init_generator = torch.Generator().manual_seed(seed)  # CPU init: the same weights on any device
+        with torch.device("meta"):
+            self.encoder = HindsightEncoder(obs_dim, act_dim, config)
+            self.policy = ConditionedPolicy(obs_dim, act_dim, config)
+        for module in (self.encoder, self.policy):
+            module.to_empty(device="cpu")
+            for sub in module.modules():
+                init_gpt_weights(sub, init_generator)
+            module.to(self.device)
+        z_star = torch.randn(config.embedding_dim, generator=init_generator) * config.z_star_init_std
+        self.z_star = nn.Parameter(z_star.to(self.device))
+
+        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        self.encoder_optimizer, self.policy_optimizer, self.z_star_optimizer = (
+            torch.optim.AdamW(params, lr=lr, weight_decay=config.weight_decay, **fused)
+            for params, lr in (
+                (self.encoder.parameters(), config.lr),
+                (self.policy.parameters(), config.lr),
+                ([self.z_star], config.z_star_lr),
+            )
+        )
+        self.np_rng = np.random.default_rng(seed)
+        self.dropout_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+        self.use_bf16 = use_cpu_bf16(config.bf16, self.device)
+        self.steps_done = 0
+
+    # -- pieces --------------------------------------------------------------------------------
+
+    def _gather(self, starts: torch.Tensor, length: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        rows = starts[:, None] + torch.arange(length, device=self.device)
+        return self._states[rows], self._actions[rows], self._timesteps[rows]
+
+    def _autocast(self):
+        if self.use_bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _triplets(self, queries: np.ndarray, labels: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(preferred, other) segment starts of every FIRST / SECOND answer."""
+        queries = np.asarray(queries, np.int64).reshape(-1, 2)
+        labels = np.asarray(labels).reshape(-1)
+        if len(queries) != len(labels):
+            raise ClarifyError(f"oppo: {len(queries)} queries but {len(labels)} labels")
+        known = np.isin(labels, [int(label) for label in Label])
+        if not known.all():
+            raise ClarifyError(f"oppo: unknown label value(s) {sorted(set(labels[~known].tolist()))}")
+        valid = np.isin(queries, self.segments.starts)
+        if not valid.all():
+            raise ClarifyError(f"oppo: {int(queries[~valid][0])} is not a valid segment start for this dataset")
+        strict = (labels == Label.FIRST) | (labels == Label.SECOND)
+        second = labels[strict] == Label.SECOND
+        pairs = queries[strict]
+        preferred = np.where(second, pairs[:, 1], pairs[:, 0])
+        other = np.where(second, pairs[:, 0], pairs[:, 1])
+        return torch.as_tensor(preferred, device=self.device), torch.as_tensor(other, device=self.device)
+
+    def update(self, preferred: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+        """One alternating update (module docstring, steps 1-3); returns the ``LOSS_NAMES`` values."""
+        config = self.config
+        k, h = config.context_length, self.segments.length
+        recon_starts = torch.as_tensor(
+            self.recon_segments.sample(self.np_rng, config.recon_batch_size), device=self.device
+        )
+        has_pairs = len(preferred) > 0
+        if has_pairs:
+            pick = torch.as_tensor(self.np_rng.integers(len(preferred), size=config.batch_size), device=self.device)
+            labelled = torch.cat([preferred[pick], other[pick]])
+        self.encoder.train()
+        self.policy.train()
+        generator = self.dropout_generator
+        states, actions, timesteps = self._gather(recon_starts, k)
+        with self._autocast():
+            if has_pairs and k == h:  # one packed encoder pass
+                z_all = self.encoder(
+                    *(torch.cat([a, b]) for a, b in zip((states, actions, timesteps), self._gather(labelled, h))),
+                    generator,
+                )
+            else:
+                z_all = self.encoder(states, actions, timesteps, generator)
+                if has_pairs:
+                    z_all = torch.cat([z_all, self.encoder(*self._gather(labelled, h), generator)])
+            predicted = self.policy(z_all[: len(recon_starts)], states, actions, timesteps, generator)
+        z_all = z_all.float()
+        recon = F.mse_loss(predicted.float(), actions)
+        norm = norm_loss(z_all)
+        z_plus, z_minus = z_all[len(recon_starts) :].chunk(2) if has_pairs else (z_all[:0], z_all[:0])
+        pref = triplet_loss(self.z_star.detach(), z_plus, z_minus, config.margin)
+        loss = recon + config.alpha * pref + config.beta * norm
+
+        warmup = min((self.steps_done + 1) / config.warmup_steps, 1.0) if config.warmup_steps else 1.0
+        for group in self.policy_optimizer.param_groups:
+            group["lr"] = config.lr * warmup
+        self.encoder_optimizer.zero_grad(set_to_none=True)
+        self.policy_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.encoder.parameters(), config.grad_clip, foreach=True)
+        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), config.grad_clip, foreach=True)
+        self.encoder_optimizer.step()
+        self.policy_optimizer.step()
+
+        z_star_pref = torch.zeros((), device=self.device)
+        if has_pairs:
+            with torch.no_grad(), self._autocast():
+                z_new = self.encoder(*self._gather(labelled, h), generator).float()
+            z_star_pref = triplet_loss(self.z_star, *z_new.chunk(2), config.margin)
+            self.z_star_optimizer.zero_grad(set_to_none=True)
+            z_star_pref.backward()
+            self.z_star_optimizer.step()
+        self.steps_done += 1
+        return torch.stack([loss.detach(), recon.detach(), pref.detach(), norm.detach(), z_star_pref.detach()])
+
+    def current_policy(self) -> OPPOPolicy:
+        """The live policy conditioned on the live z* (shares their tensors)."""
+        return OPPOPolicy(
+            self.policy,
+            self.z_star.detach(),
+            self.state_mean,
+            self.state_std,
+            self.config.context_length,
+            self.horizon,
+            self.config.max_timestep,
+        )
+
+    # -- PolicyLearner -------------------------------------------------------------------------
+
+    def learn(
+        self,
+        rewards: np.ndarray | None,
+        queries: np.ndarray,
+        labels: np.ndarray,
+        evaluate: Evaluate,
+        on_eval: Callable[[int, float, dict], None],
+        resume: dict | None = None,
+        on_checkpoint: Callable[[dict], None] | None = None,
+        progress: bool = False,
+    ) -> PolicyResult:
+        """``config.num_updates`` updates from the run's labelled pairs (``rewards`` is not used: OPPO has no
+        reward); evaluates every ``eval_every`` updates and after the last, then checkpoints."""
+        config = self.config
+        preferred, other = self._triplets(queries, labels)
+        curve: list[tuple[int, float]] = []
+        if resume is not None:
+            self.load_state_dict(resume)
+            curve = [(int(step), float(score)) for step, score in resume["curve"]]
+        sums = torch.zeros(len(LOSS_NAMES), device=self.device)
+        count = 0
+        iterator = range(self.steps_done + 1, config.num_updates + 1)
+        if progress:
+            from tqdm.auto import tqdm
+
+            iterator = tqdm(iterator, desc="oppo", unit="update", leave=False)
+        for step in iterator:
+            sums += self.update(preferred, other)
+            count += 1
+            if step % config.eval_every == 0 or step == config.num_updates:
+                losses = dict(zip(LOSS_NAMES, (sums / count).tolist()))
+                sums.zero_()
+                count = 0
+                score = float(evaluate(self.current_policy().act))
+                curve.append((step, score))
+                on_eval(step, score, losses)
+                if on_checkpoint is not None:
+                    on_checkpoint({**self.state_dict(), "curve": [list(point) for point in curve]})
+        snapshot = OPPOPolicy(
+            copy.deepcopy(self.policy).eval(),
+            self.z_star.detach().clone(),
+            self.state_mean,
+            self.state_std,
+            config.context_length,
+            self.horizon,
+            config.max_timestep,
+        )
+        return PolicyResult(policy=snapshot, curve=curve)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """A snapshot for resuming (tensors and plain values only: ``torch.load(weights_only=True)`` reads it)."""
+        return {
+            "encoder": copy.deepcopy(self.encoder.state_dict()),
+            "policy": copy.deepcopy(self.policy.state_dict()),
+            "z_star": self.z_star.detach().clone(),
+            "encoder_optimizer": copy.deepcopy(self.encoder_optimizer.state_dict()),
+            "policy_optimizer": copy.deepcopy(self.policy_optimizer.state_dict()),
+            "z_star_optimizer": copy.deepcopy(self.z_star_optimizer.state_dict()),
+            "state_mean": torch.from_numpy(self.state_mean.copy()),
+            "state_std": torch.from_numpy(self.state_std.copy()),
+            "config": asdict(self.config),
+            "steps_done": self.steps_done,
+            "np_rng": self.np_rng.bit_generator.state,
+            "dropout_generator": self.dropout_generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["config"] != asdict(self.config):
+            raise ClarifyError("oppo: checkpoint was written with a different OPPOConfig")
+        mean, std = np.asarray(state["state_mean"]), np.asarray(state["state_std"])
+        if not (np.allclose(mean, self.state_mean) and np.allclose(std, self.state_std)):
+            raise ClarifyError("oppo: checkpoint's state normalisation does not match this dataset")
+        self.encoder.load_state_dict(state["encoder"])
+        self.policy.load_state_dict(state["policy"])
+        with torch.no_grad():
+            self.z_star.copy_(state["z_star"])
+        self.encoder_optimizer.load_state_dict(state["encoder_optimizer"])
+        self.policy_optimizer.load_state_dict(state["policy_optimizer"])
+        self.z_star_optimizer.load_state_dict(state["z_star_optimizer"])
+        self.steps_done = int(state["steps_done"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+        self.dropout_generator.set_state(state["dropout_generator"])

@@ -1,0 +1,183 @@
+"""OPPO: the losses on hand-made embeddings, conditioning on z, the evaluation context, exact resume."""
+
+import io
+
+import numpy as np
+import pytest
+import torch
+from conftest import synthetic_dataset
+
+from clarify.data.segments import SegmentIndex
+from clarify.errors import ClarifyError
+from clarify.feedback.labels import Label
+from clarify.policy.oppo import OPPOConfig, OPPOLearner, OPPOPolicy, norm_loss, triplet_loss
+
+TINY = {
+    "embedding_dim": 4,
+    "hidden_dim": 16,
+    "n_layers": 1,
+    "n_heads": 2,
+    "context_length": 6,
+    "batch_size": 8,
+    "recon_batch_size": 8,
+    "num_updates": 6,
+    "eval_every": 2,
+    "warmup_steps": 3,
+}
+
+
+def _learner(seed=0, segment_length=6, **config):
+    data = synthetic_dataset(episodes=3, length=40, obs_dim=5, act_dim=2)
+    view = data.view()
+    segments = SegmentIndex.of(view, segment_length)
+    return data, segments, OPPOLearner(view, segments, OPPOConfig(**{**TINY, **config}), seed=seed)
+
+
+def _labels(segments, n=30, seed=0):
+    rng = np.random.default_rng(seed)
+    queries = segments.starts[rng.integers(len(segments), size=(n, 2))]
+    labels = rng.integers(0, 4, size=n).astype(np.int8)
+    return queries, labels
+
+
+def test_triplet_loss_on_hand_made_embeddings():
+    z_star = torch.tensor([0.0, 0.0])
+    z_plus = torch.tensor([[3.0, 4.0], [1.0, 0.0]])  # distances 5 and 1 from z*
+    z_minus = torch.tensor([[0.0, 1.0], [0.0, 3.0]])  # distances 1 and 3
+    # max(0, 5 - 1 + 1) = 5 and max(0, 1 - 3 + 1) = 0
+    assert triplet_loss(z_star, z_plus, z_minus, margin=1.0).item() == pytest.approx(2.5)
+    assert triplet_loss(z_star, z_plus, z_minus, margin=2.5).item() == pytest.approx((6.5 + 0.5) / 2)
+    assert triplet_loss(z_star, z_plus[:0], z_minus[:0], margin=1.0).item() == 0.0
+    # The same as PyTorch's triplet margin loss (up to its 1e-6 distance epsilon), per-row anchors too.
+    anchors = z_star.expand(2, 2)
+    reference = torch.nn.functional.triplet_margin_loss(anchors, z_plus, z_minus, margin=1.0)
+    assert triplet_loss(anchors, z_plus, z_minus, 1.0).item() == pytest.approx(reference.item(), abs=1e-5)
+    assert norm_loss(torch.tensor([[3.0, 4.0], [0.0, 0.5]])).item() == pytest.approx((16 + 0.25) / 2)
+
+
+def test_triplets_are_the_clear_answers_oriented_preferred_first():
+    _, segments, learner = _learner()
+    s = segments.starts
+    queries = np.array([[s[0], s[1]], [s[2], s[3]], [s[4], s[5]], [s[6], s[7]]])
+    labels = np.array([Label.FIRST, Label.SECOND, Label.NO_COP, Label.EQUAL], np.int8)
+    preferred, other = learner._triplets(queries, labels)
+    assert preferred.tolist() == [s[0], s[3]] and other.tolist() == [s[1], s[2]]
+    with pytest.raises(ClarifyError, match="segment start"):
+        learner._triplets(np.array([[s[-1] + 1, s[0]]]), np.array([Label.FIRST], np.int8))
+    with pytest.raises(ClarifyError, match="unknown label"):
+        learner._triplets(queries, np.array([0, 1, 2, 7], np.int8))
+
+
+def test_policy_conditions_on_z():
+    _, segments, learner = _learner()
+    learner.policy.eval()
+    states, actions, timesteps = learner._gather(torch.as_tensor(segments.starts[:3]), 6)
+    with torch.no_grad():
+        a = learner.policy(torch.zeros(4), states, actions, timesteps)
+        b = learner.policy(torch.ones(4), states, actions, timesteps)
+    assert (a - b).abs().min() > 0  # every step of every segment depends on z
+    observations = np.asarray(learner._states[:2].numpy() * learner.state_std + learner.state_mean)
+
+    def play(z):
+        return OPPOPolicy(learner.policy, z, learner.state_mean, learner.state_std, 6, 40, 1000).act(observations)
+
+    assert not np.allclose(play(torch.zeros(4)), play(torch.full((4,), 2.0)))
+
+
+def test_evaluation_context_matches_training_and_restarts_at_the_horizon():
+    data, _, learner = _learner()
+    learner.policy.eval()
+    horizon, k = 40, 6
+    policy = OPPOPolicy(
+        learner.policy, learner.z_star.detach(), learner.state_mean, learner.state_std, k, horizon, 1000
+    )
+    # Two envs replay episodes 0 and 1 of the dataset in lockstep, taking the dataset's actions as context.
+    episodes = [data.observations[:horizon], data.observations[horizon : 2 * horizon]]
+    played = []
+    for t in range(horizon):
+        played.append(policy.act(np.stack([episodes[0][t], episodes[1][t]])))
+        policy._actions[:, min(t, k - 1)] = torch.as_tensor(np.stack([data.actions[t], data.actions[horizon + t]]))
+    for t in [0, 3, 5, 6, 20, 39]:
+        for row in range(2):
+            lo = row * horizon + max(0, t - k + 1)
+            states, actions, timesteps = learner._gather(torch.tensor([lo]), min(t + 1, k))
+            with torch.no_grad():
+                expected = learner.policy(learner.z_star.detach(), states, actions, timesteps)[0, -1]
+            np.testing.assert_allclose(played[t][row], expected.numpy(), atol=1e-5)
+    # After `horizon` steps every row starts a new episode: the first action repeats exactly.
+    again = policy.act(np.stack([episodes[0][0], episodes[1][0]]))
+    np.testing.assert_allclose(again, played[0], atol=1e-6)
+
+
+def _fake_evaluate(scores):
+    probe = np.random.default_rng(5).normal(size=(3, 5)).astype(np.float32)
+
+    def evaluate(act_fn):
+        score = float(np.asarray(act_fn(probe)).sum())
+        scores.append(score)
+        return score
+
+    return evaluate
+
+
+def test_resume_equals_uninterrupted_and_checkpoints_load_weights_only():
+    _, segments, learner = _learner(seed=3)
+    queries, labels = _labels(segments)
+    checkpoints, evals = [], []
+    result = learner.learn(
+        None,
+        queries,
+        labels,
+        _fake_evaluate([]),
+        lambda s, v, losses: evals.append((s, losses)),
+        on_checkpoint=checkpoints.append,
+    )
+    assert [step for step, _ in result.curve] == [2, 4, 6] and len(checkpoints) == 3
+    assert set(evals[0][1]) == {"loss", "recon", "pref", "norm", "z_star_pref"}
+    assert evals[0][1]["pref"] > 0
+
+    buffer = io.BytesIO()
+    torch.save(checkpoints[0], buffer)
+    buffer.seek(0)
+    state = torch.load(buffer, weights_only=True)
+    _, _, resumed = _learner(seed=77)
+    resumed_result = resumed.learn(None, queries, labels, _fake_evaluate([]), lambda *a: None, resume=state)
+    assert resumed_result.curve == result.curve
+    for key, value in learner.state_dict()["policy"].items():
+        assert torch.equal(value, resumed.state_dict()["policy"][key]), key
+    assert torch.equal(learner.z_star, resumed.z_star)
+    # The returned policy is a snapshot that plays the same actions as the learner's final policy.
+    probe = np.random.default_rng(1).normal(size=(2, 5)).astype(np.float32)
+    np.testing.assert_array_equal(result.policy.act(probe), resumed_result.policy.act(probe))
+    buffer = io.BytesIO()
+    torch.save(result.policy.state_dict(), buffer)
+    buffer.seek(0)
+    assert set(torch.load(buffer, weights_only=True)) == {"policy", "z_star", "state_mean", "state_std"}
+
+
+def test_z_star_moves_towards_the_preferred_embeddings():
+    _, segments, learner = _learner(seed=1, num_updates=40, eval_every=40, z_star_lr=5e-2, dropout=0.0)
+    queries, labels = _labels(segments, n=40, seed=2)
+    preferred, other = learner._triplets(queries, labels)
+
+    def margin_violation():
+        learner.encoder.eval()
+        with torch.no_grad():
+            z_plus = learner.encoder(*learner._gather(preferred, 6))
+            z_minus = learner.encoder(*learner._gather(other, 6))
+        return triplet_loss(learner.z_star.detach(), z_plus, z_minus, 1.0).item()
+
+    before = margin_violation()
+    learner.learn(None, queries, labels, _fake_evaluate([]), lambda *a: None)
+    assert margin_violation() < before
+
+
+def test_config_validation_and_a_mismatched_checkpoint():
+    with pytest.raises(ClarifyError, match="divisible"):
+        OPPOConfig(hidden_dim=30, n_heads=4)
+    with pytest.raises(ClarifyError, match="alpha"):
+        OPPOConfig(alpha=-1.0)
+    _, _, learner = _learner()
+    _, _, other = _learner(alpha=0.25)
+    with pytest.raises(ClarifyError, match="different OPPOConfig"):
+        other.load_state_dict(learner.state_dict())
