@@ -181,3 +181,5 @@ def test_config_validation_and_a_mismatched_checkpoint():
     _, _, other = _learner(alpha=0.25)
     with pytest.raises(ClarifyError, match="different OPPOConfig"):
         other.load_state_dict(learner.state_dict())
+    with pytest.raises(ClarifyError, match="context_length"):
+        _learner(segment_length=8)

@@ -347,7 +347,9 @@ class OPPOLearner:
     """OPPO as a ``clarify.policy.base.PolicyLearner``: ``OPPOLearner(view, segments, config, device=, seed=)``.
 
     ``segments`` is the run's SegmentIndex (the labelled queries' starts); reconstruction segments
-    of ``config.context_length`` steps are drawn from the view itself.
+    are drawn from it too. Its length H must equal ``config.context_length`` (the paper's K = H = 50):
+    the policy is trained on z of K-step segments and played on z*, which the triplets place among
+    z of the labelled H-step segments, so both must be embeddings of segments of one length.
     """
 
     def __init__(
@@ -359,8 +361,11 @@ class OPPOLearner:
         seed: int = 0,
     ):
         self.config = config = config or OPPOConfig()
+        if segments.length != config.context_length:
+            raise ClarifyError(
+                f"oppo: segments have length {segments.length}, oppo.context_length is {config.context_length}"
+            )
         self.segments = segments
-        self.recon_segments = SegmentIndex.of(view, config.context_length)
         self.device = torch.device(device)
         self.seed = seed
         self.horizon = get_task(view.task).horizon
@@ -438,10 +443,8 @@ class OPPOLearner:
     def update(self, preferred: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """One alternating update (module docstring, steps 1-3); returns the ``LOSS_NAMES`` values."""
         config = self.config
-        k, h = config.context_length, self.segments.length
-        recon_starts = torch.as_tensor(
-            self.recon_segments.sample(self.np_rng, config.recon_batch_size), device=self.device
-        )
+        k = config.context_length
+        recon_starts = torch.as_tensor(self.segments.sample(self.np_rng, config.recon_batch_size), device=self.device)
         has_pairs = len(preferred) > 0
         if has_pairs:
             pick = torch.as_tensor(self.np_rng.integers(len(preferred), size=config.batch_size), device=self.device)
@@ -449,22 +452,19 @@ class OPPOLearner:
         self.encoder.train()
         self.policy.train()
         generator = self.dropout_generator
-        states, actions, timesteps = self._gather(recon_starts, k)
+        # One packed encoder pass: the random segments first, then the preferred and the other ones.
+        encoded = torch.cat([recon_starts, labelled]) if has_pairs else recon_starts
+        states, actions, timesteps = self._gather(encoded, k)
+        n_recon = len(recon_starts)
         with self._autocast():
-            if has_pairs and k == h:  # one packed encoder pass
-                z_all = self.encoder(
-                    *(torch.cat([a, b]) for a, b in zip((states, actions, timesteps), self._gather(labelled, h))),
-                    generator,
-                )
-            else:
-                z_all = self.encoder(states, actions, timesteps, generator)
-                if has_pairs:
-                    z_all = torch.cat([z_all, self.encoder(*self._gather(labelled, h), generator)])
-            predicted = self.policy(z_all[: len(recon_starts)], states, actions, timesteps, generator)
+            z_all = self.encoder(states, actions, timesteps, generator)
+            predicted = self.policy(
+                z_all[:n_recon], states[:n_recon], actions[:n_recon], timesteps[:n_recon], generator
+            )
         z_all = z_all.float()
-        recon = F.mse_loss(predicted.float(), actions)
+        recon = F.mse_loss(predicted.float(), actions[:n_recon])
         norm = norm_loss(z_all)
-        z_plus, z_minus = z_all[len(recon_starts) :].chunk(2) if has_pairs else (z_all[:0], z_all[:0])
+        z_plus, z_minus = z_all[n_recon:].chunk(2) if has_pairs else (z_all[:0], z_all[:0])
         pref = triplet_loss(self.z_star.detach(), z_plus, z_minus, config.margin)
         loss = recon + config.alpha * pref + config.beta * norm
 
@@ -482,7 +482,7 @@ class OPPOLearner:
         z_star_pref = torch.zeros((), device=self.device)
         if has_pairs:
             with torch.no_grad(), self._autocast():
-                z_new = self.encoder(*self._gather(labelled, h), generator).float()
+                z_new = self.encoder(*self._gather(labelled, k), generator).float()
             z_star_pref = triplet_loss(self.z_star, *z_new.chunk(2), config.margin)
             self.z_star_optimizer.zero_grad(set_to_none=True)
             z_star_pref.backward()
