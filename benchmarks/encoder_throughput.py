@@ -48,7 +48,8 @@ from torch import nn
 
 from clarify.data.dataset import OfflineDataset
 from clarify.data.segments import SegmentIndex
-from clarify.embedding.encoder import EncoderConfig, EncoderDecoder
+from clarify.configs import resolve
+from clarify.embedding.encoder import EncoderDecoder
 from clarify.embedding.losses import (
     ambiguity_loss,
     norm_loss,
@@ -238,7 +239,7 @@ def check_same_model(ours: EncoderTrainer, theirs: ConventionalTrainer, segments
 
 
 def measure(profile: str, device: str, rounds: int, steps_per_round: int, bf16_row: bool) -> dict:
-    config = EncoderConfig.for_profile(profile, bf16="off")
+    config = replace(resolve(profile).encoder, bf16="off")
     view, segments, buffer = synthetic_problem()
     ours = EncoderTrainer(view, segments, config, device=device, seed=0)
     conventional = ConventionalTrainer(ours, view, segments, config)

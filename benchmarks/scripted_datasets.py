@@ -10,7 +10,8 @@ import numpy as np
 
 from clarify.data import SegmentIndex
 from clarify.data.scripted import generate_scripted
-from clarify.feedback import NO_COP, ScriptedTeacher, TeacherConfig, sample_queries
+from clarify.configs import TeacherConfig
+from clarify.feedback import NO_COP, ScriptedTeacher, sample_queries
 from clarify.tasks import TASKS
 
 

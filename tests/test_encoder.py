@@ -11,7 +11,8 @@ import torch
 
 from clarify.data.dataset import OfflineDataset
 from clarify.data.segments import SegmentIndex
-from clarify.embedding import EncoderConfig, EncoderDecoder, EncoderTrainer
+from clarify.configs import EncoderConfig, resolve
+from clarify.embedding import EncoderDecoder, EncoderTrainer
 from clarify.embedding.encoder import dropout_multiplier
 from clarify.errors import ClarifyError
 from clarify.feedback.buffer import PreferenceBuffer
@@ -21,7 +22,7 @@ OBS_DIM, ACT_DIM = 6, 2
 
 
 def small_config(**overrides) -> EncoderConfig:
-    return EncoderConfig.for_profile("smoke", segment_length=H, **overrides)
+    return replace(resolve("smoke").encoder, segment_length=H, **overrides)
 
 
 def synthetic_problem(episodes=24, length=40, n_queries=200, seed=0):
@@ -274,11 +275,11 @@ def test_ablation_switches_remove_the_losses(problem):
 def test_user_errors(problem):
     dataset, segments, buffer = problem
     with pytest.raises(ClarifyError, match="segment_length"):
-        EncoderTrainer(dataset.view(), segments, EncoderConfig.for_profile("smoke"), seed=0)
+        EncoderTrainer(dataset.view(), segments, resolve("smoke").encoder, seed=0)
     with pytest.raises(ClarifyError, match="max_timestep"):
         EncoderTrainer(dataset.view(), segments, small_config(max_timestep=20), seed=0)
     with pytest.raises(ClarifyError, match="profile"):
-        EncoderConfig.for_profile("huge")
+        resolve("huge")
     with pytest.raises(ClarifyError, match="divisible"):
         small_config(hidden_dim=30, n_heads=4)
     trainer = EncoderTrainer(dataset.view(), segments, small_config(), seed=0)
@@ -297,8 +298,8 @@ def test_config_profiles_are_overrides():
     paper = EncoderConfig()
     assert (paper.embedding_dim, paper.n_layers, paper.n_heads, paper.segment_length) == (16, 4, 4, 50)
     assert (paper.lambda_amb, paper.lambda_quad, paper.lambda_norm, paper.grad_clip) == (0.1, 1.0, 0.1, 0.25)
-    assert EncoderConfig.for_profile("paper") == paper
-    fast = EncoderConfig.for_profile("fast")
+    assert resolve("paper").encoder == paper
+    fast = resolve("fast").encoder
     assert fast.lambda_quad == paper.lambda_quad and fast.hidden_dim < paper.hidden_dim
     restored = replace(
         fast, hidden_dim=128, n_layers=4, n_heads=4, batch_size=256, recon_batch_size=256,

@@ -7,10 +7,10 @@ import pytest
 
 from clarify.cli import main
 from clarify.data import SegmentIndex, save_dataset
-from clarify.feedback import ScriptedTeacher, TeacherConfig
+from clarify.configs import TeacherConfig, resolve
+from clarify.feedback import ScriptedTeacher
 from clarify.pipeline import Run
 from clarify.runs import RunDir
-from clarify.settings import resolve
 
 from conftest import synthetic_dataset
 
@@ -68,11 +68,11 @@ def test_resume_after_interruption_loses_no_label(dataset_path, tmp_path, monkey
     original = RewardTrainer.train
     calls = {"n": 0}
 
-    def interrupted(self, buffer, epochs=None):
+    def interrupted(self, *args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
-        return original(self, buffer, epochs)
+        return original(self, *args, **kwargs)
 
     monkeypatch.setattr(RewardTrainer, "train", interrupted)
     with pytest.raises(KeyboardInterrupt):
@@ -106,7 +106,7 @@ def test_iql_gt_needs_no_labels(dataset_path, tmp_path):
         (["--dataset", "MISSING"], "no such dataset file"),
         (["--dataset", "CORRUPT"], "not a readable HDF5"),
         (["--task", "hammer"], "dataset is for task"),
-        (["--reward.lr", "fast"], "cannot use 'fast' as float"),
+        (["--reward.lr", "fast"], "--reward.lr"),
         (["--profile", "huge"], "unknown profile"),
     ],
 )

@@ -3,7 +3,8 @@ import pytest
 
 from clarify.data import SegmentIndex
 from clarify.feedback import NO_COP, PreferenceBuffer, SECOND
-from clarify.selection import SelectionConfig, SelectionContext, make_selector
+from clarify.configs import SelectionConfig
+from clarify.selection import SelectionContext, make_selector
 from clarify.selection.rejection import estimate_clarity_density
 
 from conftest import synthetic_dataset

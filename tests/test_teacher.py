@@ -1,14 +1,16 @@
 import numpy as np
 import pytest
 
+from clarify.configs import TeacherConfig
 from clarify.data import SegmentIndex
 from clarify.errors import ClarifyError
-from clarify.feedback import FIRST, NO_COP, SECOND, ScriptedTeacher, TeacherConfig
-from clarify.feedback.teacher import EQUAL
+from clarify.feedback import ScriptedTeacher, sample_queries
+from clarify.feedback.labels import Label
 
 from conftest import synthetic_dataset
 
 H = 4
+FIRST, SECOND, NO_COP, EQUAL = Label.FIRST, Label.SECOND, Label.NO_COP, Label.EQUAL
 
 
 def hand_built(rewards_per_episode):
@@ -25,12 +27,9 @@ def test_labels_and_skip_threshold_on_hand_built_segments():
     threshold = 0.5 * H * ds.rewards.mean()
     assert teacher.skip_threshold == pytest.approx(threshold)  # ≈ 3.11
     queries = np.array([[0, 4], [4, 0], [0, 8], [8, 12], [12, 0], [4, 8]])
-    gaps = [2, 2, 0.9, 5.1, 6, 1.1]
-    expected = [NO_COP if g < threshold else None for g in gaps]
-    labels = teacher.label(queries)
-    assert list(labels[:3]) == [NO_COP, NO_COP, NO_COP]
-    assert labels[3] == SECOND and labels[4] == FIRST and labels[5] == NO_COP
-    assert [lab == NO_COP for lab in labels] == [e == NO_COP for e in expected]
+    labels = teacher.label(queries)  # gaps 2, 2, 0.9, 5.1, 6, 1.1
+    assert labels.dtype == np.int8
+    assert list(labels) == [NO_COP, NO_COP, NO_COP, SECOND, FIRST, NO_COP]
 
     strict = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=0.0))
     assert list(strict.label(queries)) == [SECOND, FIRST, SECOND, SECOND, FIRST, FIRST]
@@ -40,6 +39,41 @@ def test_r_avg_can_be_given():
     ds, index = hand_built([[1, 1, 1, 1], [2, 2, 2, 2]])
     teacher = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=1.0), r_avg=0.1)
     assert teacher.label(np.array([[0, 4]]))[0] == SECOND  # gap 4 >= 1.0 * 4 * 0.1
+
+
+def test_bpref_skip_rule_drops_pairs_without_progress_not_close_pairs():
+    # Segment returns 0, 0.4, 8, 8.4; r_avg = 16.8 / 16, threshold 0.5 * 4 * r_avg = 2.1.
+    ds, index = hand_built([[0, 0, 0, 0], [0.1, 0.1, 0.1, 0.1], [2, 2, 2, 2], [2.1, 2.1, 2.1, 2.1]])
+    queries = np.array([[0, 4], [8, 12], [0, 8], [4, 12]])
+    gap = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=0.5, skip_rule="gap"))
+    bpref = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=0.5, skip_rule="bpref"))
+    # gap: both close pairs skipped; B-Pref: only the pair where neither segment makes progress.
+    assert list(gap.label(queries)) == [NO_COP, NO_COP, SECOND, SECOND]
+    assert list(bpref.label(queries)) == [NO_COP, SECOND, SECOND, SECOND]
+    # B-Pref keeps a query once max(R0, R1) exceeds the threshold: 2 * 4 = 8 > 2.1 here, 0.4 < 2.1.
+    assert bpref.skip_threshold == pytest.approx(0.5 * H * 16.8 / 16)
+
+
+def test_skip_rates_of_both_rules_on_a_synthetic_dataset():
+    # Half the episodes make no progress (reward 0); the others earn U(0, 2) per step.
+    episodes, length = 8, 100
+    rng = np.random.default_rng(0)
+    level = np.repeat(np.arange(episodes) % 2, length)
+    rewards = level * rng.uniform(0, 2, episodes * length)
+    ds = synthetic_dataset(episodes=episodes, length=length, rewards=rewards)
+    index = SegmentIndex.of(ds, 50)
+    queries = sample_queries(index, np.random.default_rng(1), 20_000)
+    episode = queries // length
+    both_idle = (episode % 2 == 0).all(axis=1)
+
+    bpref = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=0.1, skip_rule="bpref")).label(queries)
+    # B-Pref skips exactly the pairs of two idle segments (a quarter of all pairs) ...
+    np.testing.assert_array_equal(bpref == NO_COP, both_idle)
+    assert (bpref == NO_COP).mean() == pytest.approx(0.25, abs=0.02)
+    # ... while the gap rule at the same epsilon also skips close pairs of two working segments.
+    gap = ScriptedTeacher(ds, index, TeacherConfig(skip_rate=0.1, skip_rule="gap")).label(queries)
+    assert (gap[both_idle] == NO_COP).all()
+    assert (gap == NO_COP).mean() > (bpref == NO_COP).mean() + 0.05
 
 
 def _many(teacher, query, n=20000):
@@ -76,18 +110,38 @@ def test_equal_threshold_and_skip_precedence():
     assert list(labels) == [NO_COP, EQUAL, SECOND, SECOND]  # returns 4, 4.8, 12
 
 
+@pytest.mark.parametrize("equal_threshold", [0.1, 0.3, 0.5])
+def test_equal_threshold_at_or_below_skip_rate_never_answers_equal_with_the_gap_rule(tiny_dataset, equal_threshold):
+    index = SegmentIndex.of(tiny_dataset, 50)
+    queries = sample_queries(index, np.random.default_rng(0), 5_000)
+    config = TeacherConfig(skip_rate=0.5, equal_threshold=equal_threshold, skip_rule="gap")
+    labels = ScriptedTeacher(tiny_dataset, index, config).label(queries)
+    assert not (labels == EQUAL).any() and (labels == NO_COP).any()
+    # Above skip_rate the band between the two thresholds is answered "equal".
+    wider = ScriptedTeacher(tiny_dataset, index, TeacherConfig(skip_rate=0.5, equal_threshold=2.0)).label(queries)
+    assert (wider == EQUAL).any()
+
+
+def test_default_teacher_is_a_noiseless_oracle_except_for_skips(tiny_dataset):
+    """Defaults: no Boltzmann noise, no myopia, no mistakes, no equal answers: every answered query
+    names the segment with the larger true return, whatever the RNG."""
+    index = SegmentIndex.of(tiny_dataset, 50)
+    queries = sample_queries(index, np.random.default_rng(3), 5_000)
+    a = ScriptedTeacher(tiny_dataset, index, TeacherConfig(), np.random.default_rng(0)).label(queries)
+    b = ScriptedTeacher(tiny_dataset, index, TeacherConfig(), np.random.default_rng(99)).label(queries)
+    np.testing.assert_array_equal(a, b)
+    returns = index.segment_sums(tiny_dataset.rewards, queries.ravel()).reshape(-1, 2)
+    answered = a != NO_COP
+    assert set(np.unique(a)) == {FIRST, SECOND, NO_COP}
+    np.testing.assert_array_equal(a[answered] == SECOND, (returns[:, 1] > returns[:, 0])[answered])
+
+
 @pytest.mark.parametrize(
-    "config",
-    [TeacherConfig(skip_rate=-1), TeacherConfig(rationality=0), TeacherConfig(myopic_discount=0),
-     TeacherConfig(mistake_prob=1.5), TeacherConfig(equal_threshold=-0.1)],
+    "kwargs",
+    [dict(skip_rate=-1), dict(skip_rate=float("inf")), dict(rationality=0), dict(myopic_discount=0),
+     dict(mistake_prob=1.5), dict(equal_threshold=-0.1), dict(skip_rule="equal")],
 )
-def test_invalid_teacher_settings(config):
-    ds, index = hand_built([[1, 1, 1, 1], [2, 2, 2, 2]])
-    with pytest.raises(ClarifyError):
-        ScriptedTeacher(ds, index, config)
-
-
-def test_noise_models_are_off_by_default():
-    config = TeacherConfig()
-    assert config.rationality is None and config.myopic_discount == 1.0
-    assert config.mistake_prob == 0.0 and config.equal_threshold == 0.0
+def test_invalid_teacher_settings(kwargs):
+    with pytest.raises(ClarifyError) as info:
+        TeacherConfig(**kwargs)
+    assert "\n" not in str(info.value) and str(next(iter(kwargs))) in str(info.value)

@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
+import io
 import json
+import re
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
+import tyro
+
+from clarify.configs import PROFILES, ProfileName, RunConfig, resolve, with_segment_length
 from clarify.errors import ClarifyError
-
-# Options of `clarify train` with their own short names; every other config field is --section.name.
-_TRAIN_ALIASES = {
-    "feedback": "--feedback",
-    "seed": "--seed",
-    "device": "--device",
-    "teacher.skip_rate": "--skip-rate",
-}
 
 
 def _print_json(payload: dict) -> None:
@@ -69,20 +70,9 @@ def _report(info: dict, path: Path, as_json: bool) -> int:
     return 0
 
 
-def _no_cop_share(dataset, skip_rate: float = 0.5, pairs: int = 2000, seed: int = 0) -> float:
-    import numpy as np
-
-    from clarify.data.segments import SegmentIndex
-    from clarify.feedback import NO_COP, ScriptedTeacher, TeacherConfig, sample_queries
-
-    index = SegmentIndex.of(dataset)
-    rng = np.random.default_rng(seed)
-    teacher = ScriptedTeacher(dataset, index, TeacherConfig(skip_rate=skip_rate), rng)
-    return float((teacher.label(sample_queries(index, rng, pairs)) == NO_COP).mean())
-
-
 def cmd_data_generate(args: argparse.Namespace) -> int:
     from clarify.data.io import save_dataset
+    from clarify.feedback.stats import no_cop_share
     from clarify.tasks import get_task
 
     spec = get_task(args.task)
@@ -101,7 +91,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         progress=not args.json,
     )
     save_dataset(dataset, out)
-    info = dataset.info() | {"no_cop_share": _no_cop_share(dataset), "path": str(out)}
+    info = dataset.info() | {"no_cop_share": no_cop_share(dataset), "path": str(out)}
     return _report(info, out, args.json)
 
 
@@ -118,10 +108,11 @@ def cmd_data_import_lire(args: argparse.Namespace) -> int:
 
 def cmd_data_info(args: argparse.Namespace) -> int:
     from clarify.data.io import load_dataset
+    from clarify.feedback.stats import no_cop_share
 
     path = Path(args.file)
     dataset = load_dataset(path)
-    info = dataset.info() | {"no_cop_share": _no_cop_share(dataset), "path": str(path)}
+    info = dataset.info() | {"no_cop_share": no_cop_share(dataset), "path": str(path)}
     return _report(info, path, args.json)
 
 
@@ -146,53 +137,82 @@ def cmd_data_render(args: argparse.Namespace) -> int:
 
 
 # -- train -------------------------------------------------------------------------------------
-def _add_config_options(parser: argparse.ArgumentParser) -> None:
-    from clarify.config import flat_fields
-    from clarify.settings import RunConfig
+@dataclass
+class TrainArgs:
+    """Run Algorithm 1 into --out. Re-running on an unfinished run directory resumes it from its last
+    checkpoint; a finished one answers with its summary. Every setting's default is the paper's;
+    --profile applies its overrides first, the options given here last."""
 
-    knobs = parser.add_argument_group(
-        "every setting (defaults are the paper's; --profile applies its overrides first, these last)"
+    dataset: Path
+    """Dataset .h5 file for the task."""
+    out: Path
+    """Run directory."""
+    profile: ProfileName = "paper"
+    """Named overrides: paper (the appendix values; for GPUs and long runs), fast (minutes on a CPU), smoke (tests)."""
+    json: bool = False
+    """Print summary.json as one JSON object."""
+    # Booleans inside the config take a value (--encoder.use_quad_loss false), as in config.json.
+    config: Annotated[RunConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff] = field(default_factory=RunConfig)
+
+
+def _profile_in(argv: list[str]) -> str:
+    """The --profile value in ``argv`` (the profile decides the defaults that --help shows)."""
+    for i, arg in enumerate(argv):
+        if arg == "--profile" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--profile="):
+            return arg.split("=", 1)[1]
+    return "paper"
+
+
+def _one_line(text: str) -> str:
+    """tyro's boxed error message as one line."""
+    lines = [re.sub(r"[\u2500-\u257f]", " ", line).strip() for line in text.splitlines()]
+    kept = [line for line in lines if line and not line.startswith("For full helptext")]
+    if len(kept) > 1 and kept[1].lower().startswith(kept[0].lower()):
+        kept = kept[1:]  # the box title repeats the message's first words
+    return re.sub(r"\s+", " ", " ".join(kept)).strip()
+
+
+def parse_train(argv: list[str]) -> TrainArgs:
+    """Parse ``clarify train`` options with tyro; a bad option is one ClarifyError line."""
+    profile = _profile_in(argv)
+    if profile not in PROFILES:
+        raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
+    default = TrainArgs(
+        dataset=tyro.MISSING, out=tyro.MISSING, profile=profile,  # type: ignore[arg-type]
+        config=dataclasses.replace(resolve(profile), task=tyro.MISSING, method=tyro.MISSING),  # type: ignore[arg-type]
     )
-    for name, default, annotation, doc in flat_fields(RunConfig()):
-        if name in ("task", "method"):
-            continue
-        flag = _TRAIN_ALIASES.get(name, f"--{name}")
-        target = knobs if flag.startswith(f"--{name.split('.')[0]}.") else parser
-        type_name = getattr(annotation, "__name__", str(annotation).replace("typing.", ""))
-        target.add_argument(
-            flag,
-            dest=f"cfg:{name}",
-            default=argparse.SUPPRESS,
-            metavar=type_name.upper() if isinstance(type_name, str) and len(type_name) < 8 else "VALUE",
-            help=f"{doc} (default: {default})",
-        )
+    errors = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(errors):
+            args = tyro.cli(TrainArgs, args=argv, default=default, prog="clarify train", use_underscores=True)
+    except SystemExit as exc:
+        if exc.code:
+            raise ClarifyError(_one_line(errors.getvalue()) or "invalid options") from None
+        raise
+    return dataclasses.replace(args, config=with_segment_length(args.config))
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from clarify.config import nest
+def cmd_train(argv: list[str]) -> int:
     from clarify.pipeline import Run
-    from clarify.runs import RunDir
-    from clarify.settings import resolve
+    from clarify.report import format_summary, plot_run
 
-    overrides = {k.split(":", 1)[1]: v for k, v in vars(args).items() if k.startswith("cfg:")}
-    overrides |= {"task": args.task, "method": args.method}
-    config = resolve(args.profile, nest(overrides))
-    run_dir = RunDir(args.out)
-    if run_dir.is_finished():
-        summary = run_dir.read_summary()
-        if args.json:
-            _print_json(summary)
-        else:
-            print(f"{run_dir.root} is already finished; nothing to do (summary.json below)")
-            print(json.dumps(summary, indent=2))
-        return 0
-    summary = Run(config, args.dataset, args.out, progress=not args.json, profile=args.profile).execute()
+    args = parse_train(argv)
+    run = Run(args.config, args.dataset, args.out, progress=not args.json, profile=args.profile)
+    finished_before = run.dir.summary.is_file()
+    summary = run.execute()
+    if not finished_before:
+        try:
+            plot_run(run.dir.root)
+        except Exception as exc:  # a figure must never cost a finished run
+            run.dir.log("figure_error", error=str(exc))
     if args.json:
         _print_json(summary)
     else:
-        from clarify.report import format_summary
-
-        print(format_summary(summary, run_dir.root))
+        if finished_before:
+            print(f"{run.dir.root} is already finished; nothing to do")
+        print(format_summary(summary, run.dir.root))
     return 0
 
 
@@ -220,13 +240,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # -- parser ------------------------------------------------------------------------------------
-def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    from clarify.methods import METHODS
+def build_parser() -> argparse.ArgumentParser:
     from clarify.tasks import task_names
-
-    # The full list of training knobs imports torch and every model; build it only for `train`.
-    argv = sys.argv[1:] if argv is None else argv
-    wants_train = bool(argv) and argv[0] == "train"
 
     parser = argparse.ArgumentParser(
         prog="clarify",
@@ -275,20 +290,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_data_render)
 
     p = sub.add_parser(
-        "train",
-        help="run Algorithm 1 (label rounds, reward model, IQL, evaluation) into a run directory",
-        description="Run Algorithm 1 into RUN_DIR. Re-running on an unfinished RUN_DIR resumes from its last "
-        "finished round; a finished one is left alone.",
+        "train", add_help=False,
+        help="run Algorithm 1 (label rounds, reward model, policy, evaluation) into a run directory",
     )
-    p.add_argument("--task", required=True, help=f"one of: {', '.join(task_names())}")
-    p.add_argument("--method", required=True, help=f"one of: {', '.join(METHODS)}")
-    p.add_argument("--dataset", required=True, help="dataset .h5 file for the task")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--profile", default="paper", help="one of: paper, fast, smoke (default: paper)")
-    p.add_argument("--json", action="store_true", help="print summary.json as one JSON object")
-    if wants_train:
-        _add_config_options(p)
-    p.set_defaults(func=cmd_train)
+    p.add_argument("train_args", nargs=argparse.REMAINDER, help="see clarify train --help")
 
     p = sub.add_parser("plot", help="redraw a run directory's figures")
     p.add_argument("run_dir")
@@ -303,9 +308,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
     try:
+        if argv[:1] == ["train"]:  # tyro parses every option of `train` (argparse would take its --help)
+            return cmd_train(argv[1:])
+        args = parser.parse_args(argv)
         return args.func(args)
     except ClarifyError as exc:
         print(f"clarify: error: {exc}", file=sys.stderr)

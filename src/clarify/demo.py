@@ -19,7 +19,7 @@ def _run_one(method: str, seed: int, dataset: str, out: str, profile: str) -> di
     import torch
 
     from clarify.pipeline import Run
-    from clarify.settings import resolve
+    from clarify.configs import resolve
 
     torch.set_num_threads(1)  # two runs share the two cores
     config = resolve(profile, {"task": DEMO_TASK, "method": method, "seed": seed,

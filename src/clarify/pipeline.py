@@ -1,64 +1,49 @@
-"""Algorithm 1 for one run: label rounds → reward model (→ encoder) → relabel → IQL → evaluate.
+"""Algorithm 1 for one run of any method: label rounds → reward model (→ encoder) → relabel → policy → evaluate.
 
-Writes the run directory of DESIGN.md. After every round the preference buffer, the models and
-every RNG state are checkpointed, so re-running on the same directory resumes from the last
-finished round; a finished run (``summary.json`` present) is left alone.
+``Run(config, dataset, out)`` loads the dataset and builds every part of the method (``methods``)
+before anything is written, so a config or dataset a user got wrong fails with one line and
+leaves no file. ``Run.execute()`` then locks the run directory and runs or resumes it:
+
+- after every round the preference buffer, the models, the feedback protocol and every RNG state
+  are checkpointed (``checkpoints/loop.pt``), and ``labels.npz`` is rewritten;
+- the policy learner checkpoints at every evaluation (``checkpoints/policy_state.pt``);
+- re-running resumes from the last checkpoint; records logged after it are dropped from
+  ``metrics.jsonl`` so each round and evaluation appears once; a finished run answers with its
+  summary, but only for the same config and dataset content.
+
+The pipeline knows no method by name: the method's parts decide what happens in each phase.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-import torch
 from scipy.stats import spearmanr
 
-from clarify.data.dataset import OfflineDataset
+from clarify.configs import RunConfig, as_dict
 from clarify.data.io import load_dataset
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.buffer import PreferenceBuffer
-from clarify.feedback.queries import NO_COP, sample_queries
+from clarify.feedback.labels import is_answered
+from clarify.feedback.queries import sample_queries
 from clarify.feedback.teacher import ScriptedTeacher, Teacher
-from clarify.methods import Method, get_method
+from clarify.methods import Ingredients, Parts, build_parts, get_method
 from clarify.policy.evaluate import PolicyEvaluator
-from clarify.policy.iql import train_iql
-from clarify.reward.ensemble import RewardTrainer
-from clarify.runs import RunDir, write_json
-from clarify.selection.base import SelectionContext, make_selector
-from clarify.settings import RunConfig, as_dict
+from clarify.reward.base import RewardModel
+from clarify.runs import RunDir, file_digest, save_npz, save_torch
+from clarify.seeds import Seeds
+from clarify.selection.types import SelectionContext
 from clarify.tasks import get_task
 
 LOOP_CHECKPOINT = "loop.pt"
+POLICY_CHECKPOINT = "policy_state.pt"
 
 
-def validate(config: RunConfig, dataset: OfflineDataset | None = None) -> Method:
-    """Check a config (and its dataset) before any work; every problem is a ClarifyError."""
-    method = get_method(config.method)
-    spec = get_task(config.task)
-    if config.query_batch < 1:
-        raise ClarifyError(f"query batch M must be >= 1, got {config.query_batch}")
-    budget = config.feedback or spec.paper_feedback
-    if method.selector is not None and budget < config.query_batch:
-        raise ClarifyError(
-            f"feedback budget {budget} is smaller than one round of M = {config.query_batch} queries"
-        )
-    if config.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ClarifyError(f"device {config.device!r} requested but CUDA is not available here")
-    if dataset is not None and dataset.task != spec.name:
-        raise ClarifyError(f"dataset is for task {dataset.task!r}, but the run asks for {spec.name!r}")
-    config.teacher.validate()
-    return method
-
-
-def _rng_streams(seed: int) -> dict[str, np.random.Generator]:
-    names = ["selection", "teacher"]
-    return {n: np.random.default_rng(s) for n, s in zip(names, np.random.SeedSequence(seed).spawn(len(names)))}
-
-
-def _heldout(
+def heldout_queries(
     segments: SegmentIndex, teacher: ScriptedTeacher, rng: np.random.Generator, n_pairs: int, n_segments: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Random pairs the teacher would not skip, and random segments; drawn from their own stream."""
@@ -73,28 +58,26 @@ def _heldout(
     return pairs[:n_pairs], segments.sample(rng, n_segments)
 
 
-def reward_quality(
-    trainer: RewardTrainer, teacher: ScriptedTeacher, pairs: np.ndarray, segments: np.ndarray
-) -> dict:
+def reward_quality(model: RewardModel, teacher: ScriptedTeacher, pairs: np.ndarray, segments: np.ndarray) -> dict:
     """pair_accuracy and return_spearman on held-out data (evaluation: may read true returns)."""
-    out = {"pair_accuracy": None, "return_spearman": None}
+    out: dict[str, float | None] = {"pair_accuracy": None, "return_spearman": None}
     if len(pairs):
-        predicted = trainer.predict_segment_returns(pairs.ravel()).reshape(-1, 2)
+        predicted = model.predict_segment_returns(pairs.ravel()).reshape(-1, 2)
         true = teacher.segment_returns(pairs.ravel()).reshape(-1, 2)
         out["pair_accuracy"] = float(((predicted[:, 1] > predicted[:, 0]) == (true[:, 1] > true[:, 0])).mean())
     if len(segments) > 1:
-        rho = spearmanr(trainer.predict_segment_returns(segments), teacher.segment_returns(segments)).statistic
+        rho = spearmanr(model.predict_segment_returns(segments), teacher.segment_returns(segments)).statistic
         out["return_spearman"] = None if np.isnan(rho) else float(rho)
     return out
 
 
-def _minmax(x: np.ndarray) -> np.ndarray:
+def minmax(x: np.ndarray) -> np.ndarray:
     lo, hi = float(x.min()), float(x.max())
     return ((x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)).astype(np.float32)
 
 
 class Run:
-    """One run of Algorithm 1 on one dataset, resumable at round granularity."""
+    """One run of Algorithm 1 on one dataset, resumable after every round and every evaluation."""
 
     def __init__(
         self,
@@ -105,24 +88,29 @@ class Run:
         progress: bool = True,
         profile: str | None = None,
     ):
-        self.dataset = load_dataset(dataset_path)
-        self.method = validate(config, self.dataset)
-        self.config = config
-        self.profile = profile
-        self.dataset_path = Path(dataset_path)
-        self.dir = RunDir(out_dir)
-        self.progress = progress
+        # Everything a user can get wrong is checked here, before anything is written.
+        self.config, self.profile, self.progress = config, profile, progress
         self.spec = get_task(config.task)
+        self.method = get_method(config.method)
+        self.dataset_path = Path(dataset_path)
+        self.dataset = load_dataset(self.dataset_path)
+        if self.dataset.task != self.spec.name:
+            raise ClarifyError(f"{self.dataset_path}: dataset is for task {self.dataset.task!r}, "
+                               f"but the run asks for {self.spec.name!r}")
+        self.dir = RunDir(out_dir)
         self.budget = config.feedback or self.spec.paper_feedback
+        self.seeds = Seeds(config.seed)
         self.view = self.dataset.view()
         self.segments = SegmentIndex.of(self.view, config.segment_length)
-        self.rngs = _rng_streams(config.seed)
+        self.rngs = {"selection": self.seeds.rng("selection"), "teacher": self.seeds.rng("teacher")}
         self.scripted_teacher = ScriptedTeacher(self.dataset, self.segments, config.teacher, self.rngs["teacher"])
         self.teacher = teacher or self.scripted_teacher
+        self.parts: Parts = build_parts(
+            self.method, Ingredients(config, self.view, self.segments, self.scripted_teacher, self.seeds), self.budget
+        )
         self.buffer = PreferenceBuffer()
-        self.reward: RewardTrainer | None = None
-        self.encoder = None
-        self._writer = None
+        self._payload = self._config_payload()
+        self._writer: Any = None
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def _config_payload(self) -> dict:
@@ -130,127 +118,83 @@ class Run:
         payload["feedback"] = self.budget
         payload["profile"] = self.profile
         payload["dataset"] = str(self.dataset_path.resolve())
+        payload["dataset_sha256"] = file_digest(self.dataset_path)
         return payload
 
-    def _check_or_write_config(self) -> None:
-        payload = self._config_payload()
-        if self.dir.config.is_file():
-            stored = self.dir.read_config()
-            mine = {k: v for k, v in json.loads(json.dumps(payload)).items() if k not in ("profile", "device")}
-            theirs = {k: v for k, v in stored.items() if k not in ("profile", "device")}
-            if mine != theirs:
-                changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-                raise ClarifyError(
-                    f"{self.dir.root} holds a run with a different config (differs in: {', '.join(changed)}); "
-                    "use another --out or the same options"
-                )
-        else:
-            write_json(self.dir.config, payload)
-
-    def _scalar(self, tag: str, value, step: int) -> None:
+    def _scalar(self, tag: str, value: Any, step: int) -> None:
         if self._writer is not None and value is not None:
             self._writer.add_scalar(tag, float(value), step)
 
     def _save_loop(self, round_index: int) -> None:
+        parts = self.parts
         state = {
             "round": round_index,
-            "buffer": {k: getattr(self.buffer, k) for k in ("start0", "start1", "label", "round")},
+            "buffer": {k: np.asarray(v).tolist() for k, v in self.buffer.state_dict().items()},
             "rngs": {k: g.bit_generator.state for k, g in self.rngs.items()},
-            "reward": self.reward.state_dict() if self.reward else None,
-            "encoder": self.encoder.state_dict() if self.encoder else None,
+            "reward": parts.reward.state_dict() if parts.reward else None,
+            "encoder": parts.encoder.state_dict() if parts.encoder else None,
+            "feedback": parts.feedback.state_dict() if parts.feedback else None,
         }
-        path = self.dir.checkpoints / LOOP_CHECKPOINT
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
+        self.dir.save_checkpoint(LOOP_CHECKPOINT, state)
         # The checkpoint holds the buffer too, so labels.npz can always be rewritten from it.
-        self.buffer.save(self.dir.labels)
+        save_npz(self.dir.labels, **self.buffer.state_dict())
 
     def _load_loop(self) -> int:
         """Restore the last finished round; returns the number of finished rounds."""
-        path = self.dir.checkpoints / LOOP_CHECKPOINT
-        if not path.is_file():
+        state = self.dir.load_checkpoint(LOOP_CHECKPOINT)
+        if state is None:
             return 0
-        state = torch.load(path, weights_only=False)
-        for key, value in state["buffer"].items():
-            setattr(self.buffer, key, value)
+        parts = self.parts
+        self.buffer.load_state_dict({k: np.asarray(v) for k, v in state["buffer"].items()})
         for key, value in state["rngs"].items():
             self.rngs[key].bit_generator.state = value
-        if state["reward"] is not None:
-            self.reward.load_state_dict(state["reward"])
-        if state["encoder"] is not None and self.encoder is not None:
-            self.encoder.load_state_dict(state["encoder"])
-        self.buffer.save(self.dir.labels)
-        return state["round"] + 1
+        for part, saved in ((parts.reward, state["reward"]), (parts.encoder, state["encoder"]),
+                            (parts.feedback, state["feedback"])):
+            if part is not None and saved is not None:
+                part.load_state_dict(saved)
+        save_npz(self.dir.labels, **self.buffer.state_dict())
+        return int(state["round"]) + 1
 
-    # -- the loop ------------------------------------------------------------------------------
-    def _make_models(self) -> None:
-        cfg = self.config
-        seeds = np.random.SeedSequence(cfg.seed).spawn(5)[3:]
-        self.reward = RewardTrainer(
-            self.view, self.segments, cfg.reward, cfg.device, seed=int(seeds[0].generate_state(1)[0])
-        )
-        if self.method.uses_encoder:
-            from clarify.embedding.trainer import EncoderTrainer
-
-            self.encoder = EncoderTrainer(
-                self.view, self.segments, cfg.encoder, device=cfg.device, seed=int(seeds[1].generate_state(1)[0])
-            )
-
-    def _selector_name(self) -> str:
-        chosen = self.config.selection.selector
-        return chosen or self.method.selector
-
+    # -- phase 1: label rounds -----------------------------------------------------------------
     def learn_reward(self) -> dict:
         """Rounds of Algorithm 1 until the budget is spent; returns the held-out reward metrics."""
-        cfg = self.config
-        self._make_models()
+        cfg, parts = self.config, self.parts
+        quality: dict = {"pair_accuracy": None, "return_spearman": None}
+        if parts.feedback is None or parts.reward is None:
+            return quality
         finished_rounds = self._load_loop()
+        dropped = self.dir.drop_metrics(lambda r: r.get("event") == "round" and r.get("round", -1) >= finished_rounds)
         if finished_rounds:
-            self.dir.log("resume", finished_rounds=finished_rounds, labels=len(self.buffer))
-        selector = make_selector(self._selector_name(), cfg.selection)
-        uniform = make_selector("uniform", cfg.selection)
-        heldout_pairs, heldout_segments = _heldout(
-            self.segments, self.scripted_teacher, np.random.default_rng([cfg.seed, 1]),
-            cfg.heldout_pairs, cfg.heldout_segments,
+            self.dir.log("resume", finished_rounds=finished_rounds, labels=len(self.buffer), dropped_records=dropped)
+        heldout_pairs, heldout_segments = heldout_queries(
+            self.segments, self.scripted_teacher, self.seeds.rng("heldout"), cfg.heldout_pairs, cfg.heldout_segments
         )
         n_rounds = -(-self.budget // cfg.query_batch)
         from tqdm.auto import tqdm
 
-        quality = None
         bar = tqdm(total=n_rounds, initial=finished_rounds, desc=f"{cfg.method} rounds", disable=not self.progress)
+        measured = False
         for round_index in range(finished_rounds, n_rounds):
             t0 = time.time()
-            m = min(cfg.query_batch, self.budget - len(self.buffer))
-            context = SelectionContext(
-                self.segments,
-                self.buffer,
-                disagreement=self.reward.preference_disagreement,
-                embed=self.encoder.embed if self.encoder else None,
-            )
-            chooser = uniform if round_index == 0 else selector
-            result = chooser.select(context, self.rngs["selection"], m)
-            labels = np.asarray(self.teacher.label(result.queries), np.int8)
-            self.buffer.add(result.queries, labels, round_index)
-
+            labels = self._ask_round(round_index, min(cfg.query_batch, self.budget - len(self.buffer)))
             encoder_losses = {}
-            if self.encoder is not None:
+            if parts.encoder is not None:
                 steps = cfg.encoder.n_init_steps if round_index == 0 else cfg.encoder.n_emb_steps
-                encoder_losses = self.encoder.train(self.buffer, steps)
-            reward_stats = self.reward.train(self.buffer)
-            quality = reward_quality(self.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
-            batch_clear = float((labels != NO_COP).mean())
+                encoder_losses = parts.encoder.train(self.buffer, steps)
+            reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
+            quality = reward_quality(parts.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
+            measured = True
+            batch_clear = float(is_answered(labels).mean())
             record = self.dir.log(
                 "round",
                 round=round_index,
-                selector=chooser.name,
                 labels_total=len(self.buffer),
                 batch_clarity_ratio=batch_clear,
                 clarity_ratio=self.buffer.counts()["clarity_ratio"],
                 **reward_stats,
                 **{f"heldout_{k}": v for k, v in quality.items()},
                 **{f"encoder_{k}": v for k, v in encoder_losses.items()},
-                selection=result.metrics,
+                **parts.feedback.round_metrics(),
                 seconds=time.time() - t0,
             )
             for key in ("batch_clarity_ratio", "reward_loss", "heldout_pair_accuracy", "heldout_return_spearman"):
@@ -259,84 +203,99 @@ class Run:
             bar.update(1)
             bar.set_postfix(clear=f"{batch_clear:.2f}", acc=quality["pair_accuracy"])
         bar.close()
-        torch.save(self.reward.state_dict(), self.dir.checkpoints / "reward.pt")
-        if self.encoder is not None:
-            torch.save(self.encoder.state_dict(), self.dir.checkpoints / "encoder.pt")
+        save_torch(self.dir.checkpoints / "reward.pt", parts.reward.state_dict())
+        if parts.encoder is not None:
+            save_torch(self.dir.checkpoints / "encoder.pt", parts.encoder.state_dict())
         # The last round already measured the final model; only a resume with no round left must measure.
-        return quality or reward_quality(self.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
+        if not measured:
+            quality = reward_quality(parts.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
+        return quality
 
-    def learn_policy(self, rewards: np.ndarray) -> dict:
-        cfg, spec = self.config, self.spec
+    def _ask_round(self, round_index: int, m: int) -> np.ndarray:
+        """Ask the round's ``m`` queries (the protocol proposes them all at once or one by one)."""
+        parts = self.parts
+        assert parts.feedback is not None and parts.reward is not None
+        context = SelectionContext(
+            self.segments,
+            self.buffer,
+            disagreement=parts.reward.disagreement,
+            embed=parts.encoder.embed if parts.encoder else None,
+        )
+        answers = []
+        while m > 0:
+            queries = parts.feedback.propose(context, self.rngs["selection"], m, first_round=round_index == 0)
+            labels = np.asarray(self.teacher.label(queries), np.int8)
+            parts.feedback.receive(queries, labels)
+            self.buffer.add(queries, labels, round_index)
+            answers.append(labels)
+            m -= len(labels)
+        return np.concatenate(answers)
 
-        def on_eval(step, score, losses):
-            self.dir.log("eval", step=step, score=score, **{f"iql_{k}": v for k, v in losses.items()})
+    # -- phase 2: policy -----------------------------------------------------------------------
+    def learn_policy(self) -> dict:
+        cfg, spec, parts = self.config, self.spec, self.parts
+        rewards = minmax(parts.reward.relabel()) if parts.reward is not None else None
+        resume = self.dir.load_checkpoint(POLICY_CHECKPOINT)
+        resumed_step = int(resume["step"]) if resume else 0
+        self.dir.drop_metrics(lambda r: r.get("event") == "eval" and r.get("step", 0) > resumed_step)
+
+        def on_eval(step: int, score: float, losses: dict) -> None:
+            self.dir.log("eval", step=step, score=score, **{f"policy_{k}": v for k, v in losses.items()})
             self._scalar(f"policy/{spec.metric}", score, step)
 
         # Every evaluation plays the same seeded episodes; a Metaworld episode may stop at its
         # first success (the success rate is unchanged).
-        with PolicyEvaluator(spec, cfg.iql.eval_episodes, seed=cfg.seed + 10_000, stop_on_success=True) as evaluate:
-            result = train_iql(
-                self.view.observations,
-                self.view.actions,
-                rewards,
-                self.view.next_observations,
-                self.view.terminals,
-                cfg.iql,
-                device=cfg.device,
-                seed=cfg.seed,
-                evaluate=evaluate,
-                on_eval=on_eval,
+        with PolicyEvaluator(spec, cfg.iql.eval_episodes, seed=self.seeds.int("evaluation"),
+                             stop_on_success=True) as evaluate:
+            result = parts.policy.learn(
+                rewards, self.buffer.queries, self.buffer.label, evaluate, on_eval,
+                resume=resume, on_checkpoint=lambda state: self.dir.save_checkpoint(POLICY_CHECKPOINT, state),
                 progress=self.progress,
             )
-        torch.save(result.policy.state_dict(), self.dir.checkpoints / "policy.pt")
+        save_torch(self.dir.checkpoints / "policy.pt", result.policy.state_dict())
         curve = [[int(s), float(v)] for s, v in result.curve]
         last5 = [v for _, v in curve[-5:]]
         return {"metric": spec.metric, "last5_mean": float(np.mean(last5)) if last5 else None, "curve": curve}
 
+    # -- the whole run -------------------------------------------------------------------------
     def execute(self) -> dict:
         """Run to completion (or resume) and return the summary."""
-        if self.dir.is_finished():
-            return self.dir.read_summary()
-        start = time.time()
-        self.dir.create()
-        self._check_or_write_config()
-        from torch.utils.tensorboard import SummaryWriter
+        self.dir.check_writable()
+        with self.dir.lock():
+            if self.dir.is_finished(self._payload):
+                return self.dir.read_summary()
+            start = time.time()
+            self.dir.create()
+            self.dir.check_or_write_config(self._payload)
+            from torch.utils.tensorboard import SummaryWriter
 
-        self._writer = SummaryWriter(str(self.dir.tensorboard))
-        try:
-            if self.method.ground_truth_reward:
-                reward_metrics = {"pair_accuracy": None, "return_spearman": None}
-                # Only this method hands true rewards to the learner: it is the upper bound by definition.
-                rewards = _minmax(self.dataset.rewards)
-            else:
+            self._writer = SummaryWriter(str(self.dir.tensorboard))
+            try:
                 reward_metrics = self.learn_reward()
-                rewards = _minmax(self.reward.relabel(self.view.observations, self.view.actions))
-            policy = self.learn_policy(rewards)
-        finally:
-            self._writer.close()
-        counts = self.buffer.counts()
-        summary = {
-            "task": self.spec.name,
-            "method": self.config.method,
-            "seed": self.config.seed,
-            "skip_rate": self.config.teacher.skip_rate,
-            "profile": self.profile,
-            "labels": counts,
-            "reward": reward_metrics,
-            "policy": policy,
-            "wall_time_s": round(time.time() - start, 1),
+                policy = self.learn_policy()
+            finally:
+                self._writer.close()
+            summary = {
+                "task": self.spec.name,
+                "method": self.config.method,
+                "seed": self.config.seed,
+                "skip_rate": self.config.teacher.skip_rate,
+                "profile": self.profile,
+                "labels": self.buffer.counts(),
+                "reward": reward_metrics,
+                "policy": policy,
+                "precision": self._precision(),
+                "wall_time_s": round(time.time() - start, 1),
+            }
+            save_npz(self.dir.labels, **self.buffer.state_dict())
+            self.dir.write_summary(summary)
+            self.dir.log("finished", wall_time_s=summary["wall_time_s"])
+            return summary
+
+    def _precision(self) -> dict:
+        """What each model computed in (the paper profile is fp32 everywhere)."""
+        encoder = self.parts.encoder
+        return {
+            "policy_matmul": getattr(self.parts.policy, "matmul_dtype", None),
+            "encoder_matmul": None if encoder is None else ("bfloat16" if encoder.use_bf16 else "float32"),
         }
-        self.buffer.save(self.dir.labels)
-        write_json(self.dir.summary, summary)
-        self.dir.log("finished", wall_time_s=summary["wall_time_s"])
-        try:
-            from clarify.report import plot_run
-
-            plot_run(self.dir.root)
-        except Exception as exc:  # a figure must never cost a finished run
-            self.dir.log("figure_error", error=str(exc))
-        return summary
-
-
-def train(config: RunConfig, dataset: str | Path, out_dir: str | Path, progress: bool = True, profile=None) -> dict:
-    return Run(config, dataset, out_dir, progress=progress, profile=profile).execute()

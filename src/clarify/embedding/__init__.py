@@ -1,6 +1,6 @@
 """CLARIFY's preference-aware trajectory embedding: encoder/decoder, the four losses, the trainer."""
 
-from clarify.embedding.encoder import ENCODER_PROFILES, EncoderConfig, EncoderDecoder
+from clarify.embedding.encoder import EncoderDecoder
 from clarify.embedding.losses import (
     ambiguity_loss,
     l2_distance,
@@ -13,8 +13,6 @@ from clarify.embedding.losses import (
 from clarify.embedding.trainer import EncoderTrainer
 
 __all__ = [
-    "ENCODER_PROFILES",
-    "EncoderConfig",
     "EncoderDecoder",
     "EncoderTrainer",
     "ambiguity_loss",

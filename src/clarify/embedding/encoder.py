@@ -27,11 +27,10 @@ comes from bf16 autocast (``EncoderConfig.bf16``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
-
 import torch
 from torch import nn
 
+from clarify.configs import EncoderConfig
 from clarify.errors import ClarifyError
 from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-exported for tests)
     _ACTIVATIONS,
@@ -39,114 +38,6 @@ from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-expo
     dropout,
     dropout_multiplier,
 )
-
-
-@dataclass
-class EncoderConfig:
-    """Embedding-training settings; defaults are the paper's Table 10 (CLARIFY row) unless noted."""
-
-    embedding_dim: int = 16
-    """Dimension of the segment embedding z."""
-    hidden_dim: int = 128
-    """Transformer width (HIM's BDT value; the paper does not list it)."""
-    n_layers: int = 4
-    """Transformer blocks in the encoder, and again in the decoder."""
-    n_heads: int = 4
-    """Attention heads per block."""
-    ffn_multiplier: int = 4
-    """Feed-forward width as a multiple of ``hidden_dim`` (GPT-2/BERT's 4)."""
-    segment_length: int = 50
-    """Context length H: steps per segment."""
-    max_timestep: int = 1000
-    """Size of the learned timestep table; episodes longer than this are rejected."""
-    dropout: float = 0.1
-    """Dropout on token embeddings, attention probabilities and residual branches."""
-    activation: str = "relu"
-    """Feed-forward activation: "relu" (paper) or "gelu"."""
-    lr: float = 1e-4
-    """AdamW learning rate (not in CLARIFY's table: HIM's and OPPO's value, Table 10's OPPO row)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
-    grad_clip: float = 0.25
-    """Max global gradient norm."""
-    batch_size: int = 256
-    """Labelled queries per step (both segments embedded; drawn with replacement from D_p)."""
-    recon_batch_size: int = 256
-    """Random dataset segments per step for L_recon and L_norm (tau ~ D in Eq. recon)."""
-    lambda_amb: float = 0.1
-    """Weight of L_amb (Eq. loss_dist)."""
-    lambda_quad: float = 1.0
-    """Weight of L_quad (Eq. loss_quad)."""
-    lambda_norm: float = 0.1
-    """Weight of L_norm."""
-    use_amb_loss: bool = True
-    """Ablation switch for L_amb (paper Table 6)."""
-    use_quad_loss: bool = True
-    """Ablation switch for L_quad (paper Table 6)."""
-    n_init_steps: int = 20000
-    """n_init: encoder steps after the first (random) query batch."""
-    n_emb_steps: int = 2000
-    """n_emb: encoder steps after every later round."""
-    state_norm_eps: float = 1e-3
-    """Added to the dataset state std before dividing (as in the reference IQL)."""
-    bf16: str = "off"
-    """CPU bf16 autocast for matmuls: "off", "on", or "auto" (on CPUs with AMX-BF16 or AVX512-BF16).
-    Weights, optimizer, losses and the residual stream stay fp32. Ignored on CUDA."""
-
-    @property
-    def ffn_dim(self) -> int:
-        return self.ffn_multiplier * self.hidden_dim
-
-    def validate(self) -> "EncoderConfig":
-        if self.hidden_dim % self.n_heads:
-            raise ClarifyError(f"encoder: hidden_dim {self.hidden_dim} is not divisible by n_heads {self.n_heads}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ClarifyError(f"encoder: dropout must be in [0, 1), got {self.dropout}")
-        if self.activation not in _ACTIVATIONS:
-            raise ClarifyError(f"encoder: activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
-        if self.bf16 not in ("off", "on", "auto"):
-            raise ClarifyError(f"encoder: bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
-        if self.batch_size < 1 or self.recon_batch_size < 1:
-            raise ClarifyError("encoder: batch_size and recon_batch_size must be >= 1")
-        return self
-
-    @classmethod
-    def for_profile(cls, profile: str, **overrides) -> "EncoderConfig":
-        """The paper config with a named profile's overrides (DESIGN.md: profiles are overrides)."""
-        if profile not in ENCODER_PROFILES:
-            raise ClarifyError(f"encoder: unknown profile {profile!r}; choose from {sorted(ENCODER_PROFILES)}")
-        unknown = set(overrides) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ClarifyError(f"encoder: unknown config field(s) {sorted(unknown)}")
-        return replace(cls(), **{**ENCODER_PROFILES[profile], **overrides}).validate()
-
-
-ENCODER_PROFILES: dict[str, dict] = {
-    "paper": {},
-    # 1/32 of the paper's per-step work. Measured on 2 shared EPYC cores, one torch thread
-    # (benchmarks/encoder_throughput.py): 4-5 steps per CPU-second in fp32, 7-8 with bf16, so
-    # n_init + 10 rounds x n_emb = 800 steps take ~100-115 s (bf16) to ~160-200 s (fp32).
-    "fast": {
-        "hidden_dim": 64,
-        "n_layers": 2,
-        "n_heads": 2,
-        "batch_size": 64,
-        "recon_batch_size": 64,
-        "n_init_steps": 400,
-        "n_emb_steps": 40,
-        "bf16": "auto",
-    },
-    # For tests and smoke runs: seconds, not minutes; learns little.
-    "smoke": {
-        "hidden_dim": 32,
-        "n_layers": 1,
-        "n_heads": 2,
-        "batch_size": 32,
-        "recon_batch_size": 32,
-        "n_init_steps": 50,
-        "n_emb_steps": 10,
-    },
-}
 
 
 class TrajectoryEncoder(nn.Module):
@@ -231,7 +122,7 @@ class EncoderDecoder(nn.Module):
         device: str | torch.device = "cpu",
     ):
         super().__init__()
-        config.validate()
+
         self.obs_dim, self.act_dim = obs_dim, act_dim
         with torch.device("meta"):
             self.encoder = TrajectoryEncoder(obs_dim, act_dim, config)

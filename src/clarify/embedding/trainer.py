@@ -80,7 +80,7 @@ class EncoderTrainer:
         device: str | torch.device = "cpu",
         seed: int = 0,
     ):
-        config.validate()
+
         if segments.length != config.segment_length:
             raise ClarifyError(
                 f"encoder: segments have length {segments.length}, config.segment_length is {config.segment_length}"

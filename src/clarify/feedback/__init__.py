@@ -1,7 +1,8 @@
 """Queries, candidate sampling, teachers and the preference buffer."""
 
 from clarify.feedback.buffer import PreferenceBuffer
+from clarify.feedback.labels import Label
 from clarify.feedback.queries import FIRST, NO_COP, SECOND, sample_queries
-from clarify.feedback.teacher import ScriptedTeacher, TeacherConfig
+from clarify.feedback.teacher import ScriptedTeacher
 
-__all__ = ["FIRST", "SECOND", "NO_COP", "PreferenceBuffer", "ScriptedTeacher", "TeacherConfig", "sample_queries"]
+__all__ = ["FIRST", "SECOND", "NO_COP", "Label", "PreferenceBuffer", "ScriptedTeacher", "sample_queries"]

@@ -1,18 +1,18 @@
-"""The preference buffer D_p: labelled queries in the order they were asked, saved as ``labels.npz``."""
+"""The preference buffer D_p: labelled queries in the order they were asked (DESIGN.md's ``labels.npz``)."""
 
 from __future__ import annotations
-
-import os
-from pathlib import Path
 
 import numpy as np
 
 from clarify.errors import ClarifyError
-from clarify.feedback.queries import NO_COP
+from clarify.feedback.labels import is_answered
+
+FIELDS = {"start0": np.int64, "start1": np.int64, "label": np.int8, "round": np.int32}
+"""The arrays of ``labels.npz`` and their dtypes."""
 
 
 class PreferenceBuffer:
-    """Growing arrays ``start0, start1, label, round`` (DESIGN.md's ``labels.npz`` contract)."""
+    """Growing arrays ``start0, start1, label, round``."""
 
     def __init__(self) -> None:
         self.start0 = np.zeros(0, np.int64)
@@ -37,12 +37,8 @@ class PreferenceBuffer:
     def queries(self) -> np.ndarray:
         return np.stack([self.start0, self.start1], axis=1)
 
-    @property
-    def n_rounds(self) -> int:
-        return int(self.round.max()) + 1 if len(self) else 0
-
     def counts(self) -> dict:
-        clear = int((self.label != NO_COP).sum())
+        clear = int(is_answered(self.label).sum())
         total = len(self)
         return {
             "total": total,
@@ -51,22 +47,16 @@ class PreferenceBuffer:
             "clarity_ratio": clear / total if total else float("nan"),
         }
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write atomically, so an interrupted run never leaves a half-written file."""
-        path = Path(path)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, start0=self.start0, start1=self.start1, label=self.label, round=self.round)
-        os.replace(tmp, path)
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The four arrays (copies), exactly the ``labels.npz`` contract."""
+        return {name: getattr(self, name).copy() for name in FIELDS}
 
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> "PreferenceBuffer":
-        buffer = cls()
+    def load_state_dict(self, state: dict) -> None:
         try:
-            with np.load(path) as f:
-                buffer.start0 = f["start0"].astype(np.int64)
-                buffer.start1 = f["start1"].astype(np.int64)
-                buffer.label = f["label"].astype(np.int8)
-                buffer.round = f["round"].astype(np.int32)
-        except (OSError, KeyError, ValueError) as exc:
-            raise ClarifyError(f"{path}: not a readable labels file ({exc})") from None
-        return buffer
+            arrays = {name: np.asarray(state[name]).astype(dtype, casting="same_kind") for name, dtype in FIELDS.items()}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ClarifyError(f"not a preference buffer state ({exc})") from None
+        if len({len(a) for a in arrays.values()}) != 1 or any(a.ndim != 1 for a in arrays.values()):
+            raise ClarifyError("not a preference buffer state (arrays of different lengths)")
+        for name, array in arrays.items():
+            setattr(self, name, array)

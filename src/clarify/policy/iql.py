@@ -64,77 +64,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from clarify.errors import ClarifyError
+from clarify.configs import IQLConfig
 
 LOG_STD_MIN = -20.0
 """Lower clamp of the Gaussian actor's log standard deviation (CORL)."""
 LOG_STD_MAX = 2.0
 """Upper clamp of the Gaussian actor's log standard deviation (CORL)."""
-
-
-@dataclass
-class IQLConfig:
-    """IQL hyperparameters; defaults are the paper's / CORL's values."""
-
-    hidden_dim: int = 256
-    """Width of every hidden layer (actor, critics, value)."""
-    n_hidden: int = 2
-    """Number of hidden ReLU layers in every network."""
-    actor_lr: float = 3e-4
-    """Adam learning rate of the actor (decayed by a cosine schedule, see ``actor_lr_schedule``)."""
-    critic_lr: float = 3e-4
-    """Adam learning rate of the twin Q networks."""
-    value_lr: float = 3e-4
-    """Adam learning rate of the value network."""
-    actor_lr_schedule: Literal["cosine", "constant"] = "cosine"
-    """CORL decays the actor's learning rate to 0 over ``num_updates`` with a cosine schedule."""
-    batch_size: int = 256
-    """Transitions per update (the same batch for all three losses)."""
-    discount: float = 0.99
-    """Discount factor gamma."""
-    beta: float = 3.0
-    """AWR inverse temperature: small -> behaviour cloning, large -> greedy w.r.t. Q."""
-    expectile: float = 0.7
-    """Expectile tau of the value regression (0.5 would be a mean)."""
-    target_update_rate: float = 0.005
-    """Polyak rate of the target critics after every update."""
-    num_updates: int = 200_000
-    """Gradient updates in total."""
-    exp_adv_max: float = 100.0
-    """Clamp of the advantage weights exp(beta * A)."""
-    actor: Literal["gaussian", "deterministic"] = "gaussian"
-    """CORL's ``GaussianPolicy`` (tanh mean, state-independent log std; the mean acts) or its
-    ``DeterministicPolicy`` (tanh output, squared-error BC). CLARIFY/LiRE use the Gaussian one."""
-    normalize_states: bool = True
-    """Normalise states by the dataset mean and std."""
-    state_norm_eps: float = 1e-3
-    """Added to the per-dimension std before dividing."""
-    eval_every: int = 5_000
-    """Evaluate the policy every this many updates (and after the last one)."""
-    eval_episodes: int = 20
-    """Episodes per evaluation (read by the caller's ``evaluate``)."""
-    log_every: int = 1_000
-    """Record the three losses every this many updates."""
-    compile: Literal["auto", "always", "never"] = "auto"
-    """``torch.compile`` the fast path's elementwise loss computation (one fused kernel instead of ~40
-    small ops; ~6 s once). ``auto`` compiles for runs of >= 10,000 updates; eager on failure."""
-    matmul_precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    """Hidden-layer matmul precision of the fast path: ``auto`` picks bf16 only on a CPU with
-    native bf16 dot products (AVX-512-BF16 / AMX-BF16), fp32 everywhere else (CUDA included)."""
-
-    def __post_init__(self) -> None:
-        if self.batch_size < 1 or self.num_updates < 0 or self.n_hidden < 1 or self.hidden_dim < 1:
-            raise ClarifyError(f"IQLConfig: batch_size, n_hidden, hidden_dim must be >= 1: {self}")
-        if not 0.0 < self.expectile < 1.0:
-            raise ClarifyError(f"IQLConfig: expectile must lie in (0, 1), got {self.expectile}")
-        if self.actor not in ("gaussian", "deterministic"):
-            raise ClarifyError(f"IQLConfig: actor must be 'gaussian' or 'deterministic', got {self.actor!r}")
-        if self.compile not in ("auto", "always", "never"):
-            raise ClarifyError(f"IQLConfig: compile must be 'auto', 'always' or 'never', got {self.compile!r}")
-        if self.matmul_precision not in ("auto", "float32", "bfloat16"):
-            raise ClarifyError(f"IQLConfig: unknown matmul_precision {self.matmul_precision!r}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """Reward models learnt from preferences."""
 
-from clarify.reward.ensemble import EnsembleMLP, RewardConfig, RewardTrainer, bradley_terry_loss
+from clarify.reward.ensemble import EnsembleMLP, RewardTrainer, bradley_terry_loss
 
-__all__ = ["EnsembleMLP", "RewardConfig", "RewardTrainer", "bradley_terry_loss"]
+__all__ = ["EnsembleMLP", "RewardTrainer", "bradley_terry_loss"]

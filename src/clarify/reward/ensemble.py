@@ -1,4 +1,5 @@
-"""Markovian MLP reward ensemble trained with Bradley-Terry cross-entropy (paper Eq. 1-2, Table 9).
+"""Markovian MLP reward ensemble trained with Bradley-Terry cross-entropy (paper Eq. 1-2, Table 9),
+or with LiRE's linear Bradley-Terry model (``RewardConfig.loss = "linear_bt"``).
 
 The ensemble is one batched network: member weights are stacked along a leading axis and every
 layer is a single ``baddbmm``, so all members train in one forward/backward pass.
@@ -7,38 +8,17 @@ layer is a single ``baddbmm``, so all members train in one forward/backward pass
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from clarify.configs import RewardConfig
 from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
-from clarify.feedback.buffer import PreferenceBuffer
-from clarify.feedback.queries import FIRST, NO_COP, SECOND
-from clarify.feedback.teacher import EQUAL
-
-
-@dataclass
-class RewardConfig:
-    """Reward-model settings; defaults are the paper's Table 9."""
-
-    members: int = 3
-    """Number of ensemble members."""
-    hidden_dim: int = 256
-    """Width of each hidden layer."""
-    hidden_layers: int = 3
-    """Number of hidden layers (ReLU); the output layer has a tanh."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    batch_size: int = 128
-    """Labelled queries per gradient step (each member draws its own shuffle)."""
-    epochs: int = 50
-    """n_reward: passes over the labelled queries after each round."""
-    relabel_batch: int = 65536
-    """Transitions per forward pass when relabelling the dataset."""
+from clarify.errors import ClarifyError
+from clarify.feedback.labels import Label, is_strict
 
 
 class EnsembleMLP(nn.Module):
@@ -69,17 +49,38 @@ class EnsembleMLP(nn.Module):
         return x.squeeze(-1)
 
 
-def bradley_terry_loss(returns0: torch.Tensor, returns1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Mean cross-entropy of Eq. 2 for predicted segment returns and labels (0, 1, or 3 = equal).
+def _preference_cross_entropy(log_p0: torch.Tensor, log_p1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Mean of ``-(y0 log P0 + y1 log P1)``: FIRST → (1, 0), SECOND → (0, 1), EQUAL → (0.5, 0.5)."""
+    target_second = torch.where(labels == Label.EQUAL, 0.5, (labels == Label.SECOND).to(log_p0.dtype))
+    return (-(1 - target_second) * log_p0 - target_second * log_p1).mean()
 
-    no_cop labels (2) must be filtered out by the caller; "equal" labels get a 0.5/0.5 target.
+
+def bradley_terry_loss(returns0: torch.Tensor, returns1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of Eq. 2 for predicted segment returns and ``Label`` values (FIRST, SECOND, EQUAL).
+
+    no_cop labels must be filtered out by the caller; EQUAL labels get a 0.5/0.5 target.
     Any leading batch shape (e.g. ensemble members) is averaged over.
     """
-    logits = torch.stack([returns0, returns1], dim=-1)
-    log_p = F.log_softmax(logits, dim=-1)
-    target_second = torch.where(labels == EQUAL, 0.5, (labels == SECOND).to(log_p.dtype))
-    loss = -(1 - target_second) * log_p[..., 0] - target_second * log_p[..., 1]
-    return loss.mean()
+    log_p = F.log_softmax(torch.stack([returns0, returns1], dim=-1), dim=-1)
+    return _preference_cross_entropy(log_p[..., 0], log_p[..., 1], labels)
+
+
+def linear_scores(returns: torch.Tensor, length: int) -> torch.Tensor:
+    """LiRE's positive segment score ``S' = S + H + 1e-5``; ``S`` is a sum of H tanh rewards, so ``S' > 0``."""
+    return returns + length + 1e-5
+
+
+def linear_bradley_terry_loss(
+    returns0: torch.Tensor, returns1: torch.Tensor, labels: torch.Tensor, length: int
+) -> torch.Tensor:
+    """LiRE's linear Bradley-Terry loss: ``P(first) = S'_0 / (S'_0 + S'_1)`` (BASELINES.md 3.5).
+
+    ``returns`` are sums of ``length`` rewards bounded in (-1, 1) (the ensemble's tanh output); unbounded
+    rewards could make ``S'`` non-positive (LiRE pitfall 4). Labels and averaging as in ``bradley_terry_loss``.
+    """
+    score0, score1 = linear_scores(returns0, length), linear_scores(returns1, length)
+    log_total = torch.log(score0 + score1)
+    return _preference_cross_entropy(torch.log(score0) - log_total, torch.log(score1) - log_total, labels)
 
 
 class RewardTrainer:
@@ -102,6 +103,10 @@ class RewardTrainer:
         self.model = EnsembleMLP(features.shape[1], self.config, self.generator).to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
         self._offsets = torch.arange(segments.length, device=self.device)
+        if self.config.loss not in ("bt", "linear_bt"):
+            raise ClarifyError(f"reward.loss must be bt or linear_bt, got {self.config.loss!r}")
+        self.linear = self.config.loss == "linear_bt"
+        """LiRE's linear Bradley-Terry preference model instead of Eq. 2's softmax."""
 
     # -- predictions ---------------------------------------------------------------------------
     def segment_returns(self, starts: torch.Tensor) -> torch.Tensor:
@@ -124,66 +129,103 @@ class RewardTrainer:
         ]
         return torch.cat(out).cpu().numpy() if out else np.zeros(0, np.float32)
 
+    def preference_probability(self, returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
+        """P[second preferred] under the trained preference model (Eq. 2 or LiRE's linear BT)."""
+        if self.linear:
+            score0, score1 = linear_scores(returns0, self.segments.length), linear_scores(returns1, self.segments.length)
+            return score1 / (score0 + score1)
+        return torch.sigmoid(returns1 - returns0)
+
     @torch.no_grad()
-    def preference_disagreement(self, queries: np.ndarray, batch: int = 2048) -> np.ndarray:
+    def disagreement(self, queries: np.ndarray, batch: int = 2048) -> np.ndarray:
         """Std across members of P[second preferred] for each query (OPRL's acquisition)."""
         out = []
         for i in range(0, len(queries), batch):
             q = torch.as_tensor(queries[i : i + batch], device=self.device)
             returns = self.segment_returns(q.reshape(-1)).reshape(self.model.members, -1, 2)
-            p_second = torch.sigmoid(returns[..., 1] - returns[..., 0])
-            out.append(p_second.std(0, unbiased=False))
+            out.append(self.preference_probability(returns[..., 0], returns[..., 1]).std(0, unbiased=False))
         return torch.cat(out).cpu().numpy() if out else np.zeros(0, np.float32)
 
+    preference_disagreement = disagreement  # old name, still called by pipeline.py; remove once it calls disagreement
+
     @torch.no_grad()
-    def relabel(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Ensemble-mean reward for every transition (paper Table 9: "Average")."""
-        out = []
+    def relabel(self) -> np.ndarray:
+        """Ensemble-mean reward of every transition of the view the trainer was built on (Table 9: "Average")."""
         step = self.config.relabel_batch
-        for i in range(0, len(observations), step):
-            x = np.concatenate([observations[i : i + step], actions[i : i + step]], axis=1)
-            out.append(self.model(torch.as_tensor(x, dtype=torch.float32, device=self.device)).mean(0))
+        out = [self.model(self.features[i : i + step]).mean(0) for i in range(0, len(self.features), step)]
         return torch.cat(out).cpu().numpy()
 
     # -- training ------------------------------------------------------------------------------
-    def train(self, buffer: PreferenceBuffer, epochs: int | None = None) -> dict:
-        """``epochs`` passes over the clear (and "equal") labels; no_cop labels never enter the loss."""
-        epochs = self.config.epochs if epochs is None else epochs
-        usable = buffer.label != NO_COP
+    def loss(self, returns0: torch.Tensor, returns1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """The preference loss of ``config.loss`` (labels FIRST, SECOND or EQUAL)."""
+        if self.linear:
+            return linear_bradley_terry_loss(returns0, returns1, labels, self.segments.length)
+        return bradley_terry_loss(returns0, returns1, labels)
+
+    def train(self, queries: np.ndarray, labels: np.ndarray) -> dict:
+        """One round's n_reward on every labelled pair so far; no_cop labels never enter the loss.
+
+        ``config.schedule``: ``steps`` makes exactly ``config.steps`` minibatch steps (Algorithm 1),
+        reshuffling when a pass ends; ``epochs`` makes ``config.epochs`` passes; ``early_stop`` makes up
+        to ``config.epochs`` passes and stops after the first whose train ``accuracy`` reaches
+        ``config.early_stop_accuracy`` (the authors' code). Each member draws its own shuffle and
+        gradients are zeroed every minibatch.
+        """
+        queries = np.asarray(queries, np.int64).reshape(-1, 2)
+        labels = np.asarray(labels).reshape(-1)
+        if len(queries) != len(labels):
+            raise ClarifyError(f"reward training got {len(queries)} queries but {len(labels)} labels")
+        cfg = self.config
+        usable = labels != Label.NO_COP
         n = int(usable.sum())
-        if n == 0 or epochs == 0:
-            return {"reward_loss": float("nan"), "reward_train_accuracy": float("nan"), "reward_labels_used": n}
-        starts = torch.as_tensor(buffer.queries[usable], device=self.device)  # (n, 2)
-        labels = torch.as_tensor(buffer.label[usable].astype(np.int64), device=self.device)
-        members, batch = self.model.members, self.config.batch_size
+        batch = cfg.batch_size
+        batches_per_epoch = -(-n // batch)
+        if n == 0:
+            max_steps = 0
+        elif cfg.schedule == "steps":
+            max_steps = cfg.steps
+        else:
+            max_steps = cfg.epochs * batches_per_epoch
+        starts = torch.as_tensor(queries[usable], device=self.device)  # (n, 2)
+        targets = torch.as_tensor(labels[usable].astype(np.int64), device=self.device)
+        members = self.model.members
         self.model.train()
-        losses = []
-        for _ in range(epochs):
+        losses: list[float] = []
+        while len(losses) < max_steps:
             # An independent shuffle per member, as separately trained models would see.
             order = torch.argsort(torch.rand(members, n, generator=self.generator), dim=1).to(self.device)
             for i in range(0, n, batch):
                 idx = order[:, i : i + batch]  # (members, b)
                 pair = starts[idx]  # (members, b, 2)
                 returns = self.segment_returns(pair.reshape(members, -1)).reshape(members, -1, 2)
-                loss = bradley_terry_loss(returns[..., 0], returns[..., 1], labels[idx]) * members
+                loss = self.loss(returns[..., 0], returns[..., 1], targets[idx]) * members
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
                 losses.append(loss.item() / members)
+                if len(losses) == max_steps:
+                    break
+            if cfg.schedule == "early_stop" and self.accuracy(queries, labels) >= cfg.early_stop_accuracy:
+                break
         return {
-            "reward_loss": float(np.mean(losses[-max(1, len(losses) // epochs) :])),
-            "reward_train_accuracy": self.accuracy(buffer),
+            "reward_loss": float(np.mean(losses[-batches_per_epoch:])) if losses else float("nan"),
+            "reward_train_accuracy": self.accuracy(queries, labels),
             "reward_labels_used": n,
+            "reward_steps": len(losses),
+            "reward_epochs": len(losses) / batches_per_epoch if n else 0.0,
         }
 
     @torch.no_grad()
-    def accuracy(self, buffer: PreferenceBuffer) -> float:
-        clear = (buffer.label == FIRST) | (buffer.label == SECOND)
-        if not clear.any():
+    def accuracy(self, queries: np.ndarray, labels: np.ndarray) -> float:
+        """Share of the strict labels (FIRST/SECOND) the ensemble mean gets right; EQUAL and no_cop are not counted."""
+        queries = np.asarray(queries, np.int64).reshape(-1, 2)
+        labels = np.asarray(labels).reshape(-1)
+        strict = is_strict(labels)
+        if not strict.any():
             return float("nan")
-        returns = self.predict_segment_returns(buffer.queries[clear].reshape(-1)).reshape(-1, 2)
+        returns = self.predict_segment_returns(queries[strict].reshape(-1)).reshape(-1, 2)
         predicted_second = returns[:, 1] > returns[:, 0]
-        return float((predicted_second == (buffer.label[clear] == SECOND)).mean())
+        return float((predicted_second == (labels[strict] == Label.SECOND)).mean())
 
     def state_dict(self) -> dict:
         return {

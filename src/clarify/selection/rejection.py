@@ -13,7 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from clarify.feedback.queries import NO_COP, sample_queries
-from clarify.selection.base import SelectionConfig, SelectionContext, SelectionResult, top_by_disagreement
+from clarify.configs import SelectionConfig
+from clarify.selection.base import top_by_disagreement
+from clarify.selection.types import SelectionContext, SelectionResult
 
 PSEUDO_COUNT = 1.0
 """Additive smoothing of the per-bin clear share, so rho_clr / rho_amb stays finite."""
@@ -97,6 +99,8 @@ class RejectionSelector:
     """CLARIFY: rejection-sample a fresh pool by rho(d), then keep the M with the largest disagreement."""
 
     name = "rejection"
+    needs_disagreement = True
+    needs_embedding = True
 
     def __init__(self, config: SelectionConfig):
         self.config = config
@@ -138,6 +142,7 @@ class DensitySelector(RejectionSelector):
     """Ablation of Table 5: the M pool queries with the highest clear share rho_clr(d)."""
 
     name = "density"
+    needs_disagreement = False
 
     def select(self, context: SelectionContext, rng: np.random.Generator, m: int) -> SelectionResult:
         pool, distances, density = self._pool_and_density(context, rng, m)

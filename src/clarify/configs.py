@@ -1,0 +1,374 @@
+"""Every setting of a run, in one torch-free module, and the named profiles (``paper``, ``fast``, ``smoke``).
+
+Each part of a method has one config dataclass; every field carries a one-line doc (shown by
+``clarify train --help``, which ``tyro`` builds from these classes) and the paper's value as its
+default (Algorithm 1, Tables 7-10). Every config validates itself in ``__post_init__`` (so a config
+that exists is valid: built by hand, by ``tyro``, by ``dataclasses.replace`` or from
+``config.json``), raising ``ClarifyError`` with a one-line message. Checks that need several
+parts at once (a selector that needs an encoder, a budget smaller than one round) live in
+``methods.build_parts``, which runs before anything is written.
+
+Profiles are named overrides of the paper's config (``PROFILES``), applied by ``resolve``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
+
+import tyro
+
+from clarify.errors import ClarifyError
+
+SEED_LIMIT = 2**32
+"""Seeds are 32-bit unsigned integers (numpy's SeedSequence accepts more, but torch and the envs do not)."""
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ClarifyError(message)
+
+
+def _positive(section: str, **values: float) -> None:
+    for name, value in values.items():
+        _require(value >= 1, f"{section}.{name} must be >= 1, got {value}")
+
+
+@dataclass
+class TeacherConfig:
+    """Scripted teacher (Section 5.1) plus the B-Pref noise family; every noise model is off by default."""
+
+    skip_rate: Annotated[float, tyro.conf.arg(aliases=("--skip-rate",))] = 0.5
+    """epsilon: answer no_cop when |R0 - R1| < epsilon * H * r_avg (the CLARIFY paper's gap rule, Section 5.1)."""
+    skip_rule: Literal["gap", "bpref"] = "gap"
+    """Which queries skip_rate skips (no_cop): gap = the CLARIFY paper's |R0 - R1| < epsilon*H*r_avg; bpref = B-Pref's skip, max(R0, R1) <= epsilon*H*r_avg (neither segment shows progress; B-Pref drops those)."""
+    rationality: float | None = None
+    """Boltzmann beta: P(second) = sigmoid(beta * (R1 - R0)); None = always the better segment."""
+    myopic_discount: float = 1.0
+    """gamma: weight reward t steps before the segment's end by gamma**t when comparing."""
+    mistake_prob: float = 0.0
+    """Probability of flipping a clear answer."""
+    equal_threshold: float = 0.0
+    """Answer "equal" (label 3) when |R0 - R1| < equal_threshold * H * r_avg and the query was not skipped; with skip_rule gap, equal_threshold <= skip_rate never gives an equal answer (those queries are skipped first)."""
+
+    def __post_init__(self) -> None:
+        _require(math.isfinite(self.skip_rate) and self.skip_rate >= 0, f"teacher.skip_rate must be a finite number >= 0, got {self.skip_rate}")
+        _require(
+            self.rationality is None or (math.isfinite(self.rationality) and self.rationality > 0),
+            f"teacher.rationality must be > 0, got {self.rationality}",
+        )
+        _require(0.0 < self.myopic_discount <= 1.0, f"teacher.myopic_discount must be in (0, 1], got {self.myopic_discount}")
+        _require(0.0 <= self.mistake_prob <= 1.0, f"teacher.mistake_prob must be in [0, 1], got {self.mistake_prob}")
+        _require(
+            math.isfinite(self.equal_threshold) and self.equal_threshold >= 0,
+            f"teacher.equal_threshold must be >= 0, got {self.equal_threshold}",
+        )
+        _require(self.skip_rule in ("gap", "bpref"), f"teacher.skip_rule must be 'gap' or 'bpref', got {self.skip_rule!r}")
+
+
+@dataclass
+class RewardConfig:
+    """Markovian MLP reward ensemble; defaults are the paper's Table 9."""
+
+    members: int = 3
+    """Number of ensemble members."""
+    hidden_dim: int = 256
+    """Width of each hidden layer."""
+    hidden_layers: int = 3
+    """Number of hidden layers (ReLU); the output layer has a tanh."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    batch_size: int = 128
+    """Labelled queries per gradient step (each member draws its own shuffle)."""
+    epochs: int = 50
+    """n_reward as passes over the labelled queries each round (schedule epochs; the cap for early_stop)."""
+    schedule: Literal["steps", "epochs", "early_stop"] = "epochs"
+    """n_reward's unit: steps (Algorithm 1), epochs, or early_stop (the authors' code: <= epochs, stop at accuracy)."""
+    steps: int = 50
+    """n_reward as gradient steps each round (schedule steps; Algorithm 1, Table 9)."""
+    early_stop_accuracy: float = 0.97
+    """schedule early_stop: stop a round's training once train accuracy on strict labels reaches this."""
+    loss: Literal["bt", "linear_bt"] = "bt"
+    """Preference model: Bradley-Terry on segment returns (Eq. 2) or LiRE's linear BT (S + H over the sum)."""
+    relabel_batch: int = 65536
+    """Transitions per forward pass when relabelling the dataset."""
+
+    def __post_init__(self) -> None:
+        _positive("reward", members=self.members, hidden_dim=self.hidden_dim, hidden_layers=self.hidden_layers,
+                  batch_size=self.batch_size, relabel_batch=self.relabel_batch)
+        _require(self.epochs >= 0, f"reward.epochs must be >= 0, got {self.epochs}")
+        _require(self.steps >= 0, f"reward.steps must be >= 0, got {self.steps}")
+        _require(self.schedule in ("steps", "epochs", "early_stop"),
+                 f"reward.schedule must be steps, epochs or early_stop, got {self.schedule!r}")
+        _require(0.0 < self.early_stop_accuracy <= 1.0,
+                 f"reward.early_stop_accuracy must be in (0, 1], got {self.early_stop_accuracy}")
+        _require(self.loss in ("bt", "linear_bt"), f"reward.loss must be bt or linear_bt, got {self.loss!r}")
+        _require(math.isfinite(self.lr) and self.lr > 0, f"reward.lr must be > 0, got {self.lr}")
+
+
+@dataclass
+class EncoderConfig:
+    """CLARIFY's trajectory encoder and its training; defaults are the paper's Table 10 (CLARIFY row) unless noted."""
+
+    embedding_dim: int = 16
+    """Dimension of the segment embedding z."""
+    hidden_dim: int = 128
+    """Transformer width (HIM's BDT value; the paper does not list it)."""
+    n_layers: int = 4
+    """Transformer blocks in the encoder, and again in the decoder."""
+    n_heads: int = 4
+    """Attention heads per block."""
+    ffn_multiplier: int = 4
+    """Feed-forward width as a multiple of ``hidden_dim`` (GPT-2/BERT's 4)."""
+    segment_length: tyro.conf.Suppress[int] = 50
+    """Context length H: always the run's segment_length (set by ``resolve``)."""
+    max_timestep: int = 1000
+    """Size of the learned timestep table; episodes longer than this are rejected."""
+    dropout: float = 0.1
+    """Dropout on token embeddings, attention probabilities and residual branches."""
+    activation: Literal["relu", "gelu"] = "relu"
+    """Feed-forward activation: relu (paper) or gelu."""
+    lr: float = 1e-4
+    """AdamW learning rate (not in CLARIFY's table: HIM's and OPPO's value, Table 10's OPPO row)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    grad_clip: float = 0.25
+    """Max global gradient norm."""
+    batch_size: int = 256
+    """Labelled queries per step (both segments embedded; drawn with replacement from D_p)."""
+    recon_batch_size: int = 256
+    """Random dataset segments per step for L_recon and L_norm (tau ~ D in Eq. recon)."""
+    lambda_amb: float = 0.1
+    """Weight of L_amb (Eq. loss_dist)."""
+    lambda_quad: float = 1.0
+    """Weight of L_quad (Eq. loss_quad)."""
+    lambda_norm: float = 0.1
+    """Weight of L_norm."""
+    use_amb_loss: bool = True
+    """Ablation switch for L_amb (paper Table 6)."""
+    use_quad_loss: bool = True
+    """Ablation switch for L_quad (paper Table 6)."""
+    n_init_steps: int = 20000
+    """n_init: encoder steps after the first (random) query batch."""
+    n_emb_steps: int = 2000
+    """n_emb: encoder steps after every later round."""
+    state_norm_eps: float = 1e-3
+    """Added to the dataset state std before dividing (as in the reference IQL)."""
+    bf16: Literal["off", "on", "auto"] = "off"
+    """CPU bf16 autocast for matmuls: off, on, or auto (on CPUs with AMX-BF16 or AVX512-BF16); ignored on CUDA."""
+
+    @property
+    def ffn_dim(self) -> int:
+        return self.ffn_multiplier * self.hidden_dim
+
+    def __post_init__(self) -> None:
+        _positive("encoder", embedding_dim=self.embedding_dim, hidden_dim=self.hidden_dim, n_layers=self.n_layers,
+                  n_heads=self.n_heads, ffn_multiplier=self.ffn_multiplier, segment_length=self.segment_length,
+                  max_timestep=self.max_timestep, batch_size=self.batch_size, recon_batch_size=self.recon_batch_size)
+        _require(self.hidden_dim % self.n_heads == 0,
+                 f"encoder.hidden_dim {self.hidden_dim} is not divisible by encoder.n_heads {self.n_heads}")
+        _require(0.0 <= self.dropout < 1.0, f"encoder.dropout must be in [0, 1), got {self.dropout}")
+        _require(self.lr > 0 and self.grad_clip > 0, "encoder.lr and encoder.grad_clip must be > 0")
+        _require(self.n_init_steps >= 0 and self.n_emb_steps >= 0, "encoder.n_init_steps and n_emb_steps must be >= 0")
+        _require(self.activation in ("relu", "gelu"), f"encoder.activation must be relu or gelu, got {self.activation!r}")
+        _require(self.bf16 in ("off", "on", "auto"), f"encoder.bf16 must be off, on or auto, got {self.bf16!r}")
+
+
+SelectorName = Literal["", "uniform", "disagreement", "rejection", "density"]
+
+
+@dataclass
+class SelectionConfig:
+    """Query selection (Section 4.3)."""
+
+    selector: SelectorName = ""
+    """Override the method's selector: uniform, disagreement, rejection, density ("" = the method's own)."""
+    candidates_per_query: int = 20
+    """Candidate pool size as a multiple of the query batch M (pool = M x this)."""
+    n_bins: int = 32
+    """n_bin: histogram bins over embedding distance for CLARIFY's rejection sampling (Section 4.3)."""
+
+    def __post_init__(self) -> None:
+        _positive("selection", candidates_per_query=self.candidates_per_query, n_bins=self.n_bins)
+        _require(self.selector in typing.get_args(SelectorName),
+                 f"selection.selector must be one of {', '.join(s for s in typing.get_args(SelectorName) if s)}, "
+                 f"got {self.selector!r}")
+
+
+@dataclass
+class IQLConfig:
+    """IQL hyperparameters; defaults are the paper's / CORL's values."""
+
+    hidden_dim: int = 256
+    """Width of every hidden layer (actor, critics, value)."""
+    n_hidden: int = 2
+    """Number of hidden ReLU layers in every network."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor (decayed by a cosine schedule, see actor_lr_schedule)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin Q networks."""
+    value_lr: float = 3e-4
+    """Adam learning rate of the value network."""
+    actor_lr_schedule: Literal["cosine", "constant"] = "cosine"
+    """CORL decays the actor's learning rate to 0 over num_updates with a cosine schedule."""
+    batch_size: int = 256
+    """Transitions per update (the same batch for all three losses)."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    beta: float = 3.0
+    """AWR inverse temperature: small -> behaviour cloning, large -> greedy w.r.t. Q."""
+    expectile: float = 0.7
+    """Expectile tau of the value regression (0.5 would be a mean)."""
+    target_update_rate: float = 0.005
+    """Polyak rate of the target critics after every update."""
+    num_updates: int = 200_000
+    """Gradient updates in total."""
+    exp_adv_max: float = 100.0
+    """Clamp of the advantage weights exp(beta * A)."""
+    actor: Literal["gaussian", "deterministic"] = "gaussian"
+    """CORL's GaussianPolicy (tanh mean, state-independent log std; the mean acts) or its DeterministicPolicy."""
+    normalize_states: bool = True
+    """Normalise states by the dataset mean and std."""
+    state_norm_eps: float = 1e-3
+    """Added to the per-dimension std before dividing."""
+    eval_every: int = 5_000
+    """Evaluate the policy every this many updates (and after the last one)."""
+    eval_episodes: int = 20
+    """Episodes per evaluation."""
+    log_every: int = 1_000
+    """Record the three losses every this many updates."""
+    compile: Literal["auto", "always", "never"] = "auto"
+    """torch.compile the fast path's elementwise loss computation; auto compiles for runs of >= 10,000 updates."""
+    matmul_precision: Literal["auto", "float32", "bfloat16"] = "float32"
+    """Hidden-layer matmul precision: float32 (paper), or auto = bf16 only on a CPU with native bf16 dot products."""
+
+    def __post_init__(self) -> None:
+        _positive("iql", hidden_dim=self.hidden_dim, n_hidden=self.n_hidden, batch_size=self.batch_size,
+                  eval_every=self.eval_every, eval_episodes=self.eval_episodes, log_every=self.log_every)
+        _require(self.num_updates >= 0, f"iql.num_updates must be >= 0, got {self.num_updates}")
+        _require(0.0 < self.expectile < 1.0, f"iql.expectile must lie in (0, 1), got {self.expectile}")
+        _require(0.0 <= self.discount <= 1.0, f"iql.discount must lie in [0, 1], got {self.discount}")
+        _require(0.0 < self.target_update_rate <= 1.0, f"iql.target_update_rate must lie in (0, 1], got {self.target_update_rate}")
+        _require(min(self.actor_lr, self.critic_lr, self.value_lr) > 0, "iql learning rates must be > 0")
+        for name, choices in (("actor", ("gaussian", "deterministic")), ("compile", ("auto", "always", "never")),
+                              ("matmul_precision", ("auto", "float32", "bfloat16")),
+                              ("actor_lr_schedule", ("cosine", "constant"))):
+            _require(getattr(self, name) in choices, f"iql.{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
+
+
+@dataclass
+class RunConfig:
+    """Everything that determines one run."""
+
+    task: str = "dial-turn"
+    """Task name (see clarify tasks)."""
+    method: str = "clarify"
+    """Method name (see the README's method table)."""
+    seed: int = 0
+    """Seed of every random stream of the run, in [0, 2**32)."""
+    feedback: int = 0
+    """N_total: total labels, no_cop included (0 = the task's budget from the paper's Table 8)."""
+    query_batch: int = 50
+    """M: queries per round; the first round is uniform (Algorithm 1)."""
+    segment_length: int = 50
+    """H: steps per segment."""
+    heldout_pairs: int = 1000
+    """Held-out pairs the teacher would not skip, for pair_accuracy."""
+    heldout_segments: int = 1000
+    """Held-out segments for return_spearman."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Torch device for every model: cpu or cuda."""
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    iql: IQLConfig = field(default_factory=IQLConfig)
+
+    def __post_init__(self) -> None:
+        _require(0 <= self.seed < SEED_LIMIT, f"seed must be in [0, 2**32), got {self.seed}")
+        _require(self.feedback >= 0, f"feedback must be >= 0 (0 = the paper's budget), got {self.feedback}")
+        _positive("run", query_batch=self.query_batch, segment_length=self.segment_length,
+                  heldout_pairs=self.heldout_pairs, heldout_segments=self.heldout_segments)
+        _require(self.device in ("cpu", "cuda"), f"device must be cpu or cuda, got {self.device!r}")
+
+
+# -- profiles ------------------------------------------------------------------------------------
+
+PROFILES: dict[str, dict[str, Any]] = {
+    # The paper's values, fp32 everywhere.
+    "paper": {},
+    # A CPU run of minutes that still shows the methods apart (README has the measured times).
+    # Encoder at 1/32 of the paper's per-step work; bf16 matmuls where the CPU has native bf16.
+    "fast": {
+        "feedback": 500,
+        "reward": {"epochs": 20, "hidden_dim": 128},
+        "encoder": {
+            "hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 64, "recon_batch_size": 64,
+            "n_init_steps": 400, "n_emb_steps": 40, "bf16": "auto",
+        },
+        "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10, "matmul_precision": "auto"},
+    },
+    # Seconds, for tests.
+    "smoke": {
+        "feedback": 100,
+        "heldout_pairs": 200,
+        "heldout_segments": 200,
+        "reward": {"epochs": 2, "hidden_dim": 32},
+        "encoder": {
+            "hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
+            "n_init_steps": 10, "n_emb_steps": 5,
+        },
+        "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32},
+    },
+}
+ProfileName = Literal["paper", "fast", "smoke"]
+
+
+def apply_overrides(config: Any, overrides: dict[str, Any], where: str) -> Any:
+    """A copy of a (nested) config dataclass with ``overrides`` applied; unknown keys are errors.
+
+    Values are taken as they are (profiles and ``config.json`` hold typed JSON values); each
+    config's ``__post_init__`` then validates the result.
+    """
+    names = {f.name for f in dataclasses.fields(config)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise ClarifyError(f"{where}: unknown setting {key!r}; known: {', '.join(sorted(names))}")
+        current = getattr(config, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ClarifyError(f"{where}.{key}: expected a mapping of settings")
+            changes[key] = apply_overrides(current, value, f"{where}.{key}")
+        else:
+            changes[key] = value
+    try:
+        return dataclasses.replace(config, **changes)
+    except TypeError as exc:  # e.g. a string where a number belongs, from a hand-edited config.json
+        raise ClarifyError(f"{where}: {exc}") from None
+
+
+def with_segment_length(config: RunConfig) -> RunConfig:
+    """The encoder's context is the segment: one length, set in one place."""
+    return dataclasses.replace(config, encoder=dataclasses.replace(config.encoder, segment_length=config.segment_length))
+
+
+def resolve(profile: str = "paper", overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The paper's config with a profile's overrides, then the caller's, applied in that order."""
+    if profile not in PROFILES:
+        raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
+    config = apply_overrides(RunConfig(), PROFILES[profile], f"profile {profile}")
+    return with_segment_length(apply_overrides(config, overrides or {}, "option"))
+
+
+def as_dict(config: RunConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def from_dict(payload: dict[str, Any]) -> RunConfig:
+    """Rebuild a config from ``config.json`` (keys that are not settings, such as ``profile``, are ignored)."""
+    names = {f.name for f in dataclasses.fields(RunConfig)}
+    return apply_overrides(RunConfig(), {k: v for k, v in payload.items() if k in names}, "config.json")

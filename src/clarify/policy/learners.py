@@ -1,0 +1,44 @@
+"""``PolicyLearner`` parts: IQL on the relabelled reward (every two-stage method)."""
+
+from __future__ import annotations
+
+import inspect
+from typing import Callable
+
+import numpy as np
+
+from clarify.configs import IQLConfig
+from clarify.data.dataset import TransitionView
+from clarify.policy.base import Evaluate, PolicyResult
+from clarify.policy.iql import train_iql
+
+
+class IQLLearner:
+    """IQL (CORL's, fast path) on a fixed view; rewards arrive min-max scaled to [0, 1]."""
+
+    def __init__(self, view: TransitionView, config: IQLConfig, device: str = "cpu", seed: int = 0):
+        self.view, self.config, self.device, self.seed = view, config, device, seed
+        self.matmul_dtype: str | None = None
+
+    def learn(
+        self,
+        rewards: np.ndarray | None,
+        queries: np.ndarray,
+        labels: np.ndarray,
+        evaluate: Evaluate,
+        on_eval: Callable[[int, float, dict], None],
+        resume: dict | None = None,
+        on_checkpoint: Callable[[dict], None] | None = None,
+        progress: bool = False,
+    ) -> PolicyResult:
+        assert rewards is not None, "IQL learns from a relabelled reward"
+        view = self.view
+        extra = {}
+        if "resume" in inspect.signature(train_iql).parameters:
+            extra = {"resume": resume, "on_checkpoint": on_checkpoint}
+        result = train_iql(
+            view.observations, view.actions, rewards, view.next_observations, view.terminals, self.config,
+            device=self.device, seed=self.seed, evaluate=evaluate, on_eval=on_eval, progress=progress, **extra,
+        )
+        self.matmul_dtype = getattr(result, "matmul_dtype", None)
+        return PolicyResult(result.policy, [(int(s), float(v)) for s, v in result.curve])

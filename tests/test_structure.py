@@ -1,0 +1,95 @@
+"""The house plan holds: imports flow down DESIGN.md's table of rooms, and no module imports another in a cycle."""
+
+import ast
+from pathlib import Path
+
+import clarify
+
+PACKAGE = Path(clarify.__file__).parent
+FOUNDATION = {"errors", "configs", "seeds", "nets", "runs"}
+"""Rooms anything may import: they import nothing of ours but each other's errors."""
+BELOW = {
+    "errors": set(),
+    "seeds": set(),
+    "configs": {"errors"},
+    "nets": {"errors"},
+    "runs": {"errors"},
+    "tasks": {"errors"},
+    "data": {"tasks"},
+    "feedback": {"data"},
+    "reward": {"data", "feedback"},
+    "embedding": {"data", "feedback"},
+    "selection": {"data", "feedback", "reward", "embedding"},
+    "policy": {"tasks", "data", "feedback"},
+    "methods": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy"},
+    "pipeline": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods"},
+    "report": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
+}
+"""What each room may import besides the foundation (rooms not listed, such as cli and demo, may import anything)."""
+
+
+def _modules() -> dict[str, Path]:
+    return {
+        ".".join(("clarify", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__"): path
+        for path in PACKAGE.rglob("*.py")
+    }
+
+
+def _imports(path: Path) -> set[str]:
+    """Every ``clarify.*`` module a file imports, lazily inside functions included."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("clarify"):
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names if alias.name.startswith("clarify")}
+    return found
+
+
+def _room(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "clarify"
+
+
+def test_imports_flow_down_the_rooms():
+    violations = []
+    for module, path in _modules().items():
+        room = _room(module)
+        if room not in BELOW:
+            continue
+        allowed = BELOW[room] | FOUNDATION | {room}
+        if room in FOUNDATION:
+            allowed = BELOW[room] | {room}
+        for target in _imports(path):
+            if _room(target) not in allowed:
+                violations.append(f"{module} imports {target}")
+    assert not violations, violations
+
+
+def test_no_import_cycles():
+    modules = _modules()
+    graph = {m: {t for t in _imports(p) if t in modules and t != m} for m, p in modules.items()}
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(node, stack):
+        state[node] = 1
+        stack.append(node)
+        for nxt in graph[node]:
+            if state.get(nxt) == 1:
+                cycles.append(stack[stack.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt, stack)
+        stack.pop()
+        state[node] = 2
+
+    for node in graph:
+        if node not in state:
+            visit(node, [])
+    assert not cycles, cycles
+
+
+def test_report_is_imported_only_from_above():
+    for module, path in _modules().items():
+        if _room(module) in BELOW and _room(module) != "report":
+            assert not any(_room(t) == "report" for t in _imports(path)), module
