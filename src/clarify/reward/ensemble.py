@@ -7,46 +7,40 @@ layer is a single ``baddbmm``, so all members train in one forward/backward pass
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from clarify.configs import RewardConfig
 from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label, is_strict
+from clarify.nets.stacked import StackedMLP
 
 
-class EnsembleMLP(nn.Module):
-    """``members`` independent MLPs ``r(s, a) -> (-1, 1)`` evaluated as one batched network."""
+class EnsembleMLP(StackedMLP):
+    """``members`` independent MLPs ``r(s, a) -> (-1, 1)`` evaluated as one batched network (a
+    ``StackedMLP`` with a tanh output, trained by autograd); nn.Linear's init from ``generator``."""
 
     def __init__(self, in_dim: int, config: RewardConfig, generator: torch.Generator | None = None):
-        super().__init__()
         dims = [in_dim] + [config.hidden_dim] * config.hidden_layers + [1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
-            # PyTorch's nn.Linear default init, drawn per member from an explicit generator.
-            bound = 1.0 / math.sqrt(fan_in)
-            w = (torch.rand(config.members, fan_in, fan_out, generator=generator) * 2 - 1) * bound
-            b = (torch.rand(config.members, 1, fan_out, generator=generator) * 2 - 1) * bound
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
+        super().__init__(config.members, dims, output="tanh", generator=generator)
         self.members = config.members
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    @property
+    def weights(self) -> list[torch.Tensor]:
+        """Each layer's weights as ``(members, in, out)`` views."""
+        return [self.weight(i) for i in range(len(self.layers))]
+
+    @property
+    def biases(self) -> list[torch.Tensor]:
+        """Each layer's biases as ``(members, 1, out)`` views."""
+        return [self.bias(i) for i in range(len(self.layers))]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         """``x``: ``(members, n, in_dim)`` or ``(n, in_dim)`` (shared by all members) → ``(members, n)``."""
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(self.members, -1, -1)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w)
-            x = torch.tanh(x) if i == last else F.relu(x)
-        return x.squeeze(-1)
+        return super().forward(x).squeeze(-1)
 
 
 def _preference_cross_entropy(log_p0: torch.Tensor, log_p1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
