@@ -235,7 +235,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         return 0
     from clarify.demo import run_demo
 
-    run_demo(Path(args.out or "runs/demo"), seeds=args.seeds)
+    if args.seeds < 1 or args.workers < 1:
+        raise ClarifyError("--seeds and --workers must be >= 1")
+    run_demo(Path(args.out or "runs/demo"), tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
+             seeds=args.seeds, profile=args.profile, workers=args.workers, skip_rate=args.skip_rate)
     return 0
 
 
@@ -303,6 +306,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("which", nargs="?", choices=["main", "quad"], default="main")
     p.add_argument("--out", default=None, help="output folder (default: runs/demo or runs/quad-example)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per method (default: 1)")
+    p.add_argument("--tasks", default="dial-turn", help="comma-separated tasks (default: dial-turn)")
+    p.add_argument("--methods", default="mr,oprl,clarify", help="comma-separated methods (default: mr,oprl,clarify)")
+    p.add_argument("--profile", default="fast", choices=list(PROFILES), help="profile of every run (default: fast)")
+    p.add_argument("--skip-rate", type=float, default=0.5, help="teacher skip rate epsilon (default: 0.5)")
+    p.add_argument("--workers", type=int, default=2, help="runs trained at the same time (default: 2)")
     p.set_defaults(func=cmd_demo)
     return parser
 

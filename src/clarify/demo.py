@@ -1,117 +1,139 @@
-"""``clarify demo``: a small dial-turn dataset, then mr / oprl / clarify at skip rate 0.5 (``fast``)."""
+"""``clarify demo``: small scripted datasets, then several methods at skip rate 0.5 (``fast`` profile).
+
+Runs go two at a time on the two cores (one torch thread each). While they train, a status line
+per run (method, phase, round or policy step) is read from each run's ``metrics.jsonl``: live on a
+terminal, as plain lines when the output is not one.
+"""
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from clarify.report import format_table, plot_comparison
+from clarify.runs import RunDir
 
-DEMO_TASK = "dial-turn"
+DEMO_TASKS = ("dial-turn",)
 DEMO_EPISODES = 300
 DEMO_METHODS = ("mr", "oprl", "clarify")
 DEMO_SKIP_RATE = 0.5
 
 
-def _run_one(method: str, seed: int, dataset: str, out: str, profile: str) -> dict:
+def _run_one(task: str, method: str, seed: int, dataset: str, out: str, profile: str, skip_rate: float) -> dict:
     import torch
 
-    from clarify.pipeline import Run
     from clarify.configs import resolve
+    from clarify.pipeline import Run
 
     torch.set_num_threads(1)  # two runs share the two cores
-    config = resolve(profile, {"task": DEMO_TASK, "method": method, "seed": seed,
-                               "teacher": {"skip_rate": DEMO_SKIP_RATE}})
+    config = resolve(profile, {"task": task, "method": method, "seed": seed, "teacher": {"skip_rate": skip_rate}})
     return Run(config, dataset, out, progress=False, profile=profile).execute()
 
 
-def ensure_dataset(out: Path, episodes: int = DEMO_EPISODES, seed: int = 0) -> Path:
+def ensure_dataset(out: Path, task: str, episodes: int = DEMO_EPISODES, seed: int = 0) -> Path:
     from clarify.data.io import save_dataset
     from clarify.data.scripted import generate_scripted
 
-    path = out / "data" / f"{DEMO_TASK}-scripted-{episodes}ep-seed{seed}.h5"
+    path = out / "data" / f"{task}-scripted-{episodes}ep-seed{seed}.h5"
     if path.is_file():
         print(f"using cached dataset {path}")
         return path
-    print(f"generating {episodes} {DEMO_TASK} episodes (scripted expert + behaviour noise) ...")
-    save_dataset(generate_scripted(DEMO_TASK, episodes=episodes, seed=seed), path)
+    print(f"generating {episodes} {task} episodes (scripted expert + behaviour noise) ...")
+    save_dataset(generate_scripted(task, episodes=episodes, seed=seed), path)
     return path
 
 
-def run_demo(out: Path, seeds: int = 1, profile: str = "fast", workers: int = 2) -> list[dict]:
+def run_status(root: Path) -> str:
+    """One line on where a run is, from the last record of its metrics.jsonl."""
+    run = RunDir(root)
+    if run.summary.is_file():
+        return "finished"
+    if not run.metrics.is_file():
+        return "starting"
+    records = run.read_metrics()
+    if not records:
+        return "starting"
+    last = records[-1]
+    if last.get("event") == "round":
+        return f"labels {last.get('labels_total')} (round {last.get('round', 0) + 1}), clear {last.get('clarity_ratio', 0):.2f}"
+    if last.get("event") == "eval":
+        return f"policy update {last.get('step')}, score {last.get('score', 0):.1f}"
+    return str(last.get("event"))
+
+
+class StatusBoard:
+    """Each run's status, redrawn in place on a terminal, printed as a line per change otherwise."""
+
+    def __init__(self, runs: dict[str, Path]):
+        self.runs = runs
+        self.last: dict[str, str] = {}
+        self.live = sys.stdout.isatty()
+        self._drawn = 0
+
+    def update(self) -> None:
+        status = {name: run_status(root) for name, root in self.runs.items()}
+        if self.live:
+            if self._drawn:
+                sys.stdout.write(f"\x1b[{self._drawn}F")
+            width = max(map(len, status))
+            for name, line in status.items():
+                sys.stdout.write(f"\x1b[2K  {name:<{width}}  {line}\n")
+            sys.stdout.flush()
+            self._drawn = len(status)
+        else:
+            for name, line in status.items():
+                if self.last.get(name) != line:
+                    print(f"  {name}: {line}", flush=True)
+        self.last = status
+
+
+def run_demo(
+    out: Path,
+    tasks: tuple[str, ...] = DEMO_TASKS,
+    methods: tuple[str, ...] = DEMO_METHODS,
+    seeds: int = 1,
+    profile: str = "fast",
+    workers: int = 2,
+    skip_rate: float = DEMO_SKIP_RATE,
+) -> list[dict]:
+    from clarify.methods import get_method
+    from clarify.tasks import get_task
+
+    for task in tasks:
+        get_task(task)
+    for method in methods:
+        get_method(method)
     start = time.time()
     out.mkdir(parents=True, exist_ok=True)
-    dataset = ensure_dataset(out)
-    jobs = [(m, s) for s in range(seeds) for m in DEMO_METHODS]
-    print(f"training {len(jobs)} runs ({', '.join(DEMO_METHODS)}; {seeds} seed(s); profile {profile}) "
-          f"on {workers} worker processes ...")
+    datasets = {task: ensure_dataset(out, task) for task in tasks}
+    jobs = [(t, m, s) for t in tasks for s in range(seeds) for m in methods]
+    roots = {f"{t}/{m}-seed{s}": out / t / f"{m}-seed{s}" for t, m, s in jobs}
+    print(f"training {len(jobs)} runs ({', '.join(tasks)} x {', '.join(methods)}; {seeds} seed(s); "
+          f"profile {profile}) on {workers} worker processes ...")
     summaries: list[dict] = []
+    board = StatusBoard(roots)
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         futures = {
-            pool.submit(_run_one, m, s, str(dataset), str(out / f"{m}-seed{s}"), profile): (m, s) for m, s in jobs
+            pool.submit(_run_one, t, m, s, str(datasets[t]), str(roots[f"{t}/{m}-seed{s}"]), profile, skip_rate): (t, m, s)
+            for t, m, s in jobs
         }
-        for future in cf.as_completed(futures):
-            m, s = futures[future]
-            summary = future.result()
-            summaries.append(summary)
-            print(f"  finished {m} seed {s} in {summary['wall_time_s']:.0f} s")
-    summaries.sort(key=lambda x: (DEMO_METHODS.index(x["method"]), x["seed"]))
+        pending = set(futures)
+        while pending:
+            done, pending = cf.wait(pending, timeout=2.0)
+            for future in done:
+                summaries.append(future.result())
+            board.update()
+    order = {(t, m): i for i, (t, m) in enumerate((t, m) for t in tasks for m in methods)}
+    summaries.sort(key=lambda x: (order[(x["task"], x["method"])], x["seed"]))
     print()
     print(format_table(summaries))
-    figure = plot_comparison(summaries, out / "demo.png")
-    print(f"\nrun directories: {out}/<method>-seed<k>/ (figures/ inside each)")
-    print(f"comparison figure: {figure}")
+    for task in tasks:
+        figure = plot_comparison([s for s in summaries if s["task"] == task], out / f"demo-{task}.png",
+                                 title=f"{task}, skip rate {skip_rate}")
+        print(f"comparison figure: {figure}")
+    print(f"\nrun directories: {out}/<task>/<method>-seed<k>/ (figures/ inside each)")
     print(f"total wall time: {time.time() - start:.0f} s")
     return summaries
-
-
-def _mean_std(values: list, digits: int = 3) -> str:
-    values = [v for v in values if v is not None]
-    if not values:
-        return "-"
-    mean = f"{np.mean(values):.{digits}f}"
-    return mean if len(values) == 1 else f"{mean}±{np.std(values):.{digits}f}"
-
-
-def format_table(summaries: list[dict]) -> str:
-    header = f"{'method':<9}{'seeds':>6}{'clarity ratio':>17}{'pair accuracy':>17}{'return Spearman':>19}{'success %':>15}{'wall s':>9}"
-    rows = [header, "-" * len(header)]
-    for method in dict.fromkeys(s["method"] for s in summaries):
-        group = [s for s in summaries if s["method"] == method]
-        success = [s["policy"]["last5_mean"] for s in group]
-        rows.append(
-            f"{method:<9}{len(group):>6}"
-            f"{_mean_std([s['labels']['clarity_ratio'] for s in group]):>17}"
-            f"{_mean_std([s['reward']['pair_accuracy'] for s in group]):>17}"
-            f"{_mean_std([s['reward']['return_spearman'] for s in group]):>19}"
-            f"{_mean_std(success, 1):>15}"
-            f"{np.mean([s['wall_time_s'] for s in group]):>9.0f}"
-        )
-    return "\n".join(rows)
-
-
-def plot_comparison(summaries: list[dict], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    methods = list(dict.fromkeys(s["method"] for s in summaries))
-    panels = [
-        ("clarity ratio", lambda s: s["labels"]["clarity_ratio"]),
-        ("held-out pair accuracy", lambda s: s["reward"]["pair_accuracy"]),
-        ("success rate (%)", lambda s: s["policy"]["last5_mean"]),
-    ]
-    fig, axes = plt.subplots(1, len(panels), figsize=(11, 3.2))
-    for ax, (title, get) in zip(axes, panels):
-        values = [[get(s) for s in summaries if s["method"] == m and get(s) is not None] for m in methods]
-        ax.bar(methods, [np.mean(v) if v else 0 for v in values],
-               yerr=[np.std(v) if len(v) > 1 else 0 for v in values], capsize=4, color=["C0", "C1", "C2", "C3"][: len(methods)])
-        ax.set_title(title)
-    fig.suptitle(f"{DEMO_TASK}, skip rate {DEMO_SKIP_RATE}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

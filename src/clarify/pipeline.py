@@ -4,8 +4,11 @@
 before anything is written, so a config or dataset a user got wrong fails with one line and
 leaves no file. ``Run.execute()`` then locks the run directory and runs or resumes it:
 
-- after every round the preference buffer, the models, the feedback protocol and every RNG state
-  are checkpointed (``checkpoints/loop.pt``), and ``labels.npz`` is rewritten;
+- a round is asked as batches of pending queries (``pending()``, answered by ``answer(labels)``):
+  the scripted teacher answers at once, a person through the labelling app whenever they like;
+  after every proposal and every answer the labels, the RNG states, the feedback protocol and the
+  pending batch are checkpointed (``checkpoints/loop.pt``; ``labels.npz`` is rewritten), and after
+  every round the models (``checkpoints/models.pt``), so a restart shows the same pending batch;
 - the policy learner checkpoints at every evaluation (``checkpoints/policy_state.pt``);
 - re-running resumes from the last checkpoint; records logged after it are dropped from
   ``metrics.jsonl`` so each round and evaluation appears once; a finished run answers with its
@@ -28,7 +31,7 @@ from clarify.data.io import load_dataset
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.buffer import PreferenceBuffer
-from clarify.feedback.labels import is_answered
+from clarify.feedback.labels import Label, is_answered
 from clarify.feedback.queries import sample_queries
 from clarify.feedback.teacher import ScriptedTeacher, Teacher
 from clarify.methods import Ingredients, Parts, build_parts, get_method
@@ -40,6 +43,7 @@ from clarify.selection.types import SelectionContext
 from clarify.tasks import get_task
 
 LOOP_CHECKPOINT = "loop.pt"
+MODELS_CHECKPOINT = "models.pt"
 POLICY_CHECKPOINT = "policy_state.pt"
 
 
@@ -109,8 +113,15 @@ class Run:
             self.method, Ingredients(config, self.view, self.segments, self.scripted_teacher, self.seeds), self.budget
         )
         self.buffer = PreferenceBuffer()
+        self.round_index = 0
+        """The round being asked (rounds before it are closed or, after a kill, about to be)."""
+        self.closed_rounds = 0
+        self._pending: np.ndarray | None = None
+        self.quality: dict | None = None
+        self._heldout_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._payload = self._config_payload()
         self._writer: Any = None
+        self._bar: Any = None
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def _config_payload(self) -> dict:
@@ -125,111 +136,175 @@ class Run:
         if self._writer is not None and value is not None:
             self._writer.add_scalar(tag, float(value), step)
 
-    def _save_loop(self, round_index: int) -> None:
+    # -- state on disk ----------------------------------------------------------------------
+    def _save_progress(self) -> None:
+        """The loop's progress (small; after every proposal and answer): labels, RNGs, protocol, pending batch."""
         parts = self.parts
         state = {
-            "round": round_index,
+            "round": self.round_index,
             "buffer": {k: np.asarray(v).tolist() for k, v in self.buffer.state_dict().items()},
             "rngs": {k: g.bit_generator.state for k, g in self.rngs.items()},
-            "reward": parts.reward.state_dict() if parts.reward else None,
-            "encoder": parts.encoder.state_dict() if parts.encoder else None,
             "feedback": parts.feedback.state_dict() if parts.feedback else None,
+            "pending": None if self._pending is None else self._pending.tolist(),
         }
         self.dir.save_checkpoint(LOOP_CHECKPOINT, state)
         # The checkpoint holds the buffer too, so labels.npz can always be rewritten from it.
         save_npz(self.dir.labels, **self.buffer.state_dict())
 
-    def _load_loop(self) -> int:
-        """Restore the last finished round; returns the number of finished rounds."""
-        state = self.dir.load_checkpoint(LOOP_CHECKPOINT)
-        if state is None:
-            return 0
+    def _save_models(self) -> None:
+        """The models after the last closed round (larger; once per round)."""
         parts = self.parts
-        self.buffer.load_state_dict({k: np.asarray(v) for k, v in state["buffer"].items()})
-        for key, value in state["rngs"].items():
-            self.rngs[key].bit_generator.state = value
-        for part, saved in ((parts.reward, state["reward"]), (parts.encoder, state["encoder"]),
-                            (parts.feedback, state["feedback"])):
-            if part is not None and saved is not None:
-                part.load_state_dict(saved)
-        save_npz(self.dir.labels, **self.buffer.state_dict())
-        return int(state["round"]) + 1
+        self.dir.save_checkpoint(MODELS_CHECKPOINT, {
+            "closed_rounds": self.closed_rounds,
+            "reward": parts.reward.state_dict() if parts.reward else None,
+            "encoder": parts.encoder.state_dict() if parts.encoder else None,
+        })
 
-    # -- phase 1: label rounds -----------------------------------------------------------------
-    def learn_reward(self) -> dict:
-        """Rounds of Algorithm 1 until the budget is spent; returns the held-out reward metrics."""
-        cfg, parts = self.config, self.parts
-        quality: dict = {"pair_accuracy": None, "return_spearman": None}
-        if parts.feedback is None or parts.reward is None:
-            return quality
-        finished_rounds = self._load_loop()
-        dropped = self.dir.drop_metrics(lambda r: r.get("event") == "round" and r.get("round", -1) >= finished_rounds)
-        if finished_rounds:
-            self.dir.log("resume", finished_rounds=finished_rounds, labels=len(self.buffer), dropped_records=dropped)
-        heldout_pairs, heldout_segments = heldout_queries(
-            self.segments, self.scripted_teacher, self.seeds.rng("heldout"), cfg.heldout_pairs, cfg.heldout_segments
+    def _restore(self) -> None:
+        """Continue from the checkpoints: the models of the last closed round, then the loop's progress."""
+        parts = self.parts
+        models = self.dir.load_checkpoint(MODELS_CHECKPOINT)
+        if models is not None:
+            for part, saved in ((parts.reward, models["reward"]), (parts.encoder, models["encoder"])):
+                if part is not None and saved is not None:
+                    part.load_state_dict(saved)
+            self.closed_rounds = int(models["closed_rounds"])
+        progress = self.dir.load_checkpoint(LOOP_CHECKPOINT)
+        if progress is not None:
+            self.buffer.load_state_dict({k: np.asarray(v) for k, v in progress["buffer"].items()})
+            for key, value in progress["rngs"].items():
+                self.rngs[key].bit_generator.state = value
+            if parts.feedback is not None and progress["feedback"] is not None:
+                parts.feedback.load_state_dict(progress["feedback"])
+            self.round_index = int(progress["round"])
+            self._pending = None if progress["pending"] is None else np.asarray(progress["pending"], np.int64)
+        dropped = self.dir.drop_metrics(
+            lambda r: r.get("event") == "round" and r.get("round", -1) >= self.closed_rounds
         )
-        n_rounds = -(-self.budget // cfg.query_batch)
+        if len(self.buffer):
+            self.dir.log("resume", closed_rounds=self.closed_rounds, labels=len(self.buffer),
+                         pending=0 if self._pending is None else len(self._pending), dropped_records=dropped)
+        target = self._round_target()
+        if target > 0 and self.closed_rounds <= self.round_index and self._answered_in_round() == target:
+            self._close_round()  # killed after the round's last answer, before its models were saved
+
+    # -- phase 1: label rounds, one batch of pending queries at a time -------------------------
+    @property
+    def budget_spent(self) -> bool:
+        return self.parts.feedback is None or len(self.buffer) >= self.budget
+
+    def _round_target(self) -> int:
+        """Labels the current round asks for: M, or what is left of the budget."""
+        before = int((self.buffer.round < self.round_index).sum())
+        return min(self.config.query_batch, self.budget - before)
+
+    def _answered_in_round(self) -> int:
+        return int((self.buffer.round == self.round_index).sum())
+
+    def pending(self) -> np.ndarray | None:
+        """The ``(k, 2)`` queries waiting for answers; proposed (and persisted) when none wait; None once the
+        budget is spent. A restart shows the same pending batch, not a new draw."""
+        if self._pending is None and not self.budget_spent:
+            parts = self.parts
+            assert parts.feedback is not None and parts.reward is not None
+            context = SelectionContext(
+                self.segments,
+                self.buffer,
+                disagreement=parts.reward.disagreement,
+                embed=parts.encoder.embed if parts.encoder else None,
+            )
+            remaining = self._round_target() - self._answered_in_round()
+            self._pending = np.asarray(
+                parts.feedback.propose(context, self.rngs["selection"], remaining, first_round=self.round_index == 0),
+                np.int64,
+            ).reshape(-1, 2)
+            self._save_progress()
+        return self._pending
+
+    def answer(self, labels: np.ndarray) -> bool:
+        """Answers to every pending query, in order; returns True when they closed the round (models trained)."""
+        queries = self._pending
+        if queries is None:
+            raise ClarifyError("no queries are pending")
+        labels = np.asarray(labels).reshape(-1)
+        if len(labels) != len(queries) or not np.isin(labels, [int(v) for v in Label]).all():
+            raise ClarifyError(f"expected {len(queries)} labels in {{0, 1, 2, 3}}, got {labels.tolist()}")
+        labels = labels.astype(np.int8)
+        assert self.parts.feedback is not None
+        self.parts.feedback.receive(queries, labels)
+        self.buffer.add(queries, labels, self.round_index)
+        self._pending = None
+        closed = self._answered_in_round() == self._round_target()
+        if closed:
+            self._close_round()
+        else:
+            self._save_progress()
+        return closed
+
+    def _close_round(self) -> None:
+        """Train on the round's labels (encoder, then reward model), log the round, checkpoint."""
+        cfg, parts = self.config, self.parts
+        assert parts.feedback is not None and parts.reward is not None
+        t0 = time.time()
+        r = self.round_index
+        encoder_losses = {}
+        if parts.encoder is not None:
+            steps = cfg.encoder.n_init_steps if r == 0 else cfg.encoder.n_emb_steps
+            encoder_losses = parts.encoder.train(self.buffer, steps)
+        reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
+        self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
+        round_labels = self.buffer.label[self.buffer.round == r]
+        record = self.dir.log(
+            "round",
+            round=r,
+            labels_total=len(self.buffer),
+            batch_clarity_ratio=float(is_answered(round_labels).mean()),
+            clarity_ratio=self.buffer.counts()["clarity_ratio"],
+            **reward_stats,
+            **{f"heldout_{k}": v for k, v in self.quality.items()},
+            **{f"encoder_{k}": v for k, v in encoder_losses.items()},
+            **parts.feedback.round_metrics(),
+            seconds=time.time() - t0,
+        )
+        for key in ("batch_clarity_ratio", "reward_loss", "heldout_pair_accuracy", "heldout_return_spearman"):
+            self._scalar(f"feedback/{key}", record.get(key), len(self.buffer))
+        self.closed_rounds = r + 1
+        self.round_index = r + 1
+        self._save_models()
+        self._save_progress()
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix(clear=f"{record['batch_clarity_ratio']:.2f}", acc=self.quality["pair_accuracy"])
+
+    def _heldout(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._heldout_cache is None:
+            cfg = self.config
+            self._heldout_cache = heldout_queries(self.segments, self.scripted_teacher, self.seeds.rng("heldout"),
+                                                  cfg.heldout_pairs, cfg.heldout_segments)
+        return self._heldout_cache
+
+    def learn_reward(self) -> dict:
+        """Label rounds with this run's teacher until the budget is spent; returns the held-out reward metrics."""
+        parts = self.parts
+        if parts.feedback is None or parts.reward is None:
+            return {"pair_accuracy": None, "return_spearman": None}
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n_rounds, initial=finished_rounds, desc=f"{cfg.method} rounds", disable=not self.progress)
-        measured = False
-        for round_index in range(finished_rounds, n_rounds):
-            t0 = time.time()
-            labels = self._ask_round(round_index, min(cfg.query_batch, self.budget - len(self.buffer)))
-            encoder_losses = {}
-            if parts.encoder is not None:
-                steps = cfg.encoder.n_init_steps if round_index == 0 else cfg.encoder.n_emb_steps
-                encoder_losses = parts.encoder.train(self.buffer, steps)
-            reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
-            quality = reward_quality(parts.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
-            measured = True
-            batch_clear = float(is_answered(labels).mean())
-            record = self.dir.log(
-                "round",
-                round=round_index,
-                labels_total=len(self.buffer),
-                batch_clarity_ratio=batch_clear,
-                clarity_ratio=self.buffer.counts()["clarity_ratio"],
-                **reward_stats,
-                **{f"heldout_{k}": v for k, v in quality.items()},
-                **{f"encoder_{k}": v for k, v in encoder_losses.items()},
-                **parts.feedback.round_metrics(),
-                seconds=time.time() - t0,
-            )
-            for key in ("batch_clarity_ratio", "reward_loss", "heldout_pair_accuracy", "heldout_return_spearman"):
-                self._scalar(f"feedback/{key}", record.get(key), len(self.buffer))
-            self._save_loop(round_index)
-            bar.update(1)
-            bar.set_postfix(clear=f"{batch_clear:.2f}", acc=quality["pair_accuracy"])
-        bar.close()
+        n_rounds = -(-self.budget // self.config.query_batch)
+        self._bar = tqdm(total=n_rounds, initial=self.closed_rounds, desc=f"{self.config.method} rounds",
+                         disable=not self.progress)
+        try:
+            while (queries := self.pending()) is not None:
+                self.answer(self.teacher.label(queries))
+        finally:
+            self._bar.close()
+            self._bar = None
         save_torch(self.dir.checkpoints / "reward.pt", parts.reward.state_dict())
         if parts.encoder is not None:
             save_torch(self.dir.checkpoints / "encoder.pt", parts.encoder.state_dict())
-        # The last round already measured the final model; only a resume with no round left must measure.
-        if not measured:
-            quality = reward_quality(parts.reward, self.scripted_teacher, heldout_pairs, heldout_segments)
-        return quality
-
-    def _ask_round(self, round_index: int, m: int) -> np.ndarray:
-        """Ask the round's ``m`` queries (the protocol proposes them all at once or one by one)."""
-        parts = self.parts
-        assert parts.feedback is not None and parts.reward is not None
-        context = SelectionContext(
-            self.segments,
-            self.buffer,
-            disagreement=parts.reward.disagreement,
-            embed=parts.encoder.embed if parts.encoder else None,
-        )
-        answers = []
-        while m > 0:
-            queries = parts.feedback.propose(context, self.rngs["selection"], m, first_round=round_index == 0)
-            labels = np.asarray(self.teacher.label(queries), np.int8)
-            parts.feedback.receive(queries, labels)
-            self.buffer.add(queries, labels, round_index)
-            answers.append(labels)
-            m -= len(labels)
-        return np.concatenate(answers)
+        if self.quality is None:  # resumed with every round already closed
+            self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
+        return self.quality
 
     # -- phase 2: policy -----------------------------------------------------------------------
     def learn_policy(self) -> dict:
@@ -258,6 +333,19 @@ class Run:
         return {"metric": spec.metric, "last5_mean": float(np.mean(last5)) if last5 else None, "curve": curve}
 
     # -- the whole run -------------------------------------------------------------------------
+    def open(self) -> None:
+        """Create the run directory (or check it holds this run) and restore its checkpoints.
+
+        The caller holds ``self.dir.lock()``; ``execute`` does all of this itself, a labelling
+        server calls it once and then drives ``pending()`` / ``answer()``.
+        """
+        self.dir.create()
+        self.dir.check_or_write_config(self._payload)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self._writer = SummaryWriter(str(self.dir.tensorboard))
+        self._restore()
+
     def execute(self) -> dict:
         """Run to completion (or resume) and return the summary."""
         self.dir.check_writable()
@@ -265,11 +353,7 @@ class Run:
             if self.dir.is_finished(self._payload):
                 return self.dir.read_summary()
             start = time.time()
-            self.dir.create()
-            self.dir.check_or_write_config(self._payload)
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._writer = SummaryWriter(str(self.dir.tensorboard))
+            self.open()
             try:
                 reward_metrics = self.learn_reward()
                 policy = self.learn_policy()

@@ -169,3 +169,53 @@ def _save(fig, path: Path, plt) -> Path:
     finally:
         plt.close(fig)
     return path
+
+
+# -- tables and figures over many runs ------------------------------------------------------------
+
+
+def _mean_std(values: list, digits: int = 3) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "-"
+    mean = f"{np.mean(values):.{digits}f}"
+    return mean if len(values) == 1 else f"{mean}±{np.std(values):.{digits}f}"
+
+
+def format_table(summaries: list[dict]) -> str:
+    """One row per (task, method): mean ± std over seeds of clarity, reward quality, success and wall time."""
+    header = (f"{'task':<18}{'method':<9}{'seeds':>6}{'clarity ratio':>17}{'pair accuracy':>17}"
+              f"{'return Spearman':>19}{'success %':>15}{'wall s':>9}")
+    rows = [header, "-" * len(header)]
+    for task, method in dict.fromkeys((s["task"], s["method"]) for s in summaries):
+        group = [s for s in summaries if s["task"] == task and s["method"] == method]
+        rows.append(
+            f"{task:<18}{method:<9}{len(group):>6}"
+            f"{_mean_std([s['labels']['clarity_ratio'] for s in group]):>17}"
+            f"{_mean_std([s['reward']['pair_accuracy'] for s in group]):>17}"
+            f"{_mean_std([s['reward']['return_spearman'] for s in group]):>19}"
+            f"{_mean_std([s['policy']['last5_mean'] for s in group], 1):>15}"
+            f"{np.mean([s['wall_time_s'] for s in group]):>9.0f}"
+        )
+    return "\n".join(rows)
+
+
+def plot_comparison(summaries: list[dict], path: Path, title: str = "") -> Path:
+    """Bars (mean ± std over seeds) of clarity ratio, pair accuracy and success rate per method."""
+    plt = _plt()
+    methods = list(dict.fromkeys(s["method"] for s in summaries))
+    panels = [
+        ("clarity ratio", lambda s: s["labels"]["clarity_ratio"]),
+        ("held-out pair accuracy", lambda s: s["reward"]["pair_accuracy"]),
+        ("success rate (%)", lambda s: s["policy"]["last5_mean"]),
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(11, 3.2))
+    for ax, (name, get) in zip(axes, panels):
+        values = [[get(s) for s in summaries if s["method"] == m and get(s) is not None] for m in methods]
+        ax.bar(methods, [np.mean(v) if v else 0 for v in values],
+               yerr=[np.std(v) if len(v) > 1 else 0 for v in values], capsize=4,
+               color=[f"C{i}" for i in range(len(methods))])
+        ax.set_title(name)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, Path(path), plt)
