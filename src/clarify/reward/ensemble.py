@@ -126,7 +126,8 @@ class RewardTrainer:
     def preference_probability(self, returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
         """P[second preferred] under the trained preference model (Eq. 2 or LiRE's linear BT)."""
         if self.linear:
-            score0, score1 = linear_scores(returns0, self.segments.length), linear_scores(returns1, self.segments.length)
+            length = self.segments.length
+            score0, score1 = linear_scores(returns0, length), linear_scores(returns1, length)
             return score1 / (score0 + score1)
         return torch.sigmoid(returns1 - returns0)
 
