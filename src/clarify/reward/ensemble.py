@@ -141,8 +141,6 @@ class RewardTrainer:
             out.append(self.preference_probability(returns[..., 0], returns[..., 1]).std(0, unbiased=False))
         return torch.cat(out).cpu().numpy() if out else np.zeros(0, np.float32)
 
-    preference_disagreement = disagreement  # old name, still called by pipeline.py; remove once it calls disagreement
-
     @torch.no_grad()
     def relabel(self) -> np.ndarray:
         """Ensemble-mean reward of every transition of the view the trainer was built on (Table 9: "Average")."""
