@@ -111,6 +111,10 @@ def test_a_list_never_uses_more_than_q_comparisons_and_a_new_one_follows():
     # a list closes only when the worst case of one more insertion would cross Q
     for used, groups in zip(protocol.list_comparisons[:-1], protocol.lists[:-1]):
         assert used + len(groups).bit_length() > 10
+    metrics = protocol.round_metrics()
+    assert metrics["listwise_lists"] == len(protocol.lists)
+    # distinct values: every segment is its own group
+    assert metrics["listwise_mean_segments"] == metrics["listwise_mean_groups"] > 2
 
 
 def test_q_of_one_is_independent_pairs():

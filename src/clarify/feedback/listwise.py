@@ -180,13 +180,13 @@ class ListwiseFeedback:
         worse_first = [(start, segment) for start in below] + [(segment, start) for start in above]
         return np.array(worse_first, np.int64).reshape(-1, 2)
 
-    def metrics(self) -> dict[str, float]:
-        """Per-round diagnostics for ``metrics.jsonl``."""
+    def round_metrics(self) -> dict[str, float]:
+        """Diagnostics for ``metrics.jsonl``: how many lists, and their mean segments and groups."""
         sizes = [sum(len(group) for group in groups) for groups in self.lists]
         return {
-            "lists": len(self.lists),
-            "mean_list_segments": float(np.mean(sizes)) if sizes else float("nan"),
-            "mean_list_groups": float(np.mean([len(groups) for groups in self.lists])) if sizes else float("nan"),
+            "listwise_lists": len(self.lists),
+            "listwise_mean_segments": float(np.mean(sizes)) if sizes else float("nan"),
+            "listwise_mean_groups": float(np.mean([len(groups) for groups in self.lists])) if sizes else float("nan"),
         }
 
     # -- resume ------------------------------------------------------------------------------------
