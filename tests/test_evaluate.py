@@ -79,3 +79,44 @@ def test_episode_seeds_are_a_function_of_the_seed():
     assert np.array_equal(episode_seeds(3, 5), episode_seeds(3, 5))
     assert not np.array_equal(episode_seeds(3, 5), episode_seeds(4, 5))
     assert np.array_equal(episode_seeds(3, 5)[:2], episode_seeds(3, 2))
+
+
+def _fixed_goal_set(task: str, seed: int) -> np.ndarray:
+    import pickle
+
+    from clarify.tasks.envs import make_env
+
+    env = make_env(task, seed)
+    try:
+        return np.array([pickle.loads(t.data)["rand_vec"] for t in env._variations])
+    finally:
+        env.close()
+
+
+def test_fresh_goals_are_the_same_in_every_evaluation_and_not_limited_to_the_50_variations():
+    act = _zero_policy(4)
+    with PolicyEvaluator("dial-turn", episodes=4, seed=2, num_envs=2) as evaluator:
+        assert evaluator.goals == "fresh"  # what the authors evaluated on (docs/datasets.md)
+        first = evaluator.run(act)
+        assert evaluator.run(act)["goals"] == first["goals"]
+    again = evaluate_policy("dial-turn", act, episodes=4, seed=2, num_envs=4)
+    assert again["goals"] == first["goals"] and again["returns"] == pytest.approx(first["returns"], rel=1e-6)
+    goals = np.array(first["goals"])
+    assert len(np.unique(goals, axis=0)) == 4
+    fixed_set = _fixed_goal_set("dial-turn", 2)
+    assert (np.abs(goals[:, None] - fixed_set[None]).sum(-1).min(1) > 1e-6).all()
+    other = evaluate_policy("dial-turn", act, episodes=4, seed=3, num_envs=2)
+    assert not np.array_equal(np.array(other["goals"]), goals)
+
+
+def test_fixed_goals_come_from_the_50_variations():
+    result = evaluate_policy("dial-turn", _zero_policy(4), episodes=4, seed=2, num_envs=2, goals="fixed")
+    goals = np.array(result["goals"])
+    assert (np.abs(goals[:, None] - _fixed_goal_set("dial-turn", 2)[None]).sum(-1).min(1) == 0).all()
+
+
+@pytest.mark.parametrize("kwargs, message", [(dict(seed=2**32), "evaluation seed"), (dict(seed=-1), "evaluation seed"),
+                                             (dict(goals="random"), "goals")])
+def test_bad_evaluator_settings_are_refused(kwargs, message):
+    with pytest.raises(ClarifyError, match=message):
+        PolicyEvaluator("dial-turn", episodes=1, **kwargs)

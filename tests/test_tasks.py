@@ -48,8 +48,41 @@ def test_env_dims_and_seeding(name):
         next_obs, reward, terminated, truncated, info = env.step(action)
         assert np.isfinite(reward) and not terminated and not truncated
         assert ("success" in info) == (spec.suite == "metaworld")
+        qpos, qvel = env.physics_state()
+        assert (len(qpos), len(qvel)) == (spec.nq, spec.nv)  # the registry's constants, checked at load time
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, 2**40, 0.5])
+def test_seeds_outside_32_bits_are_refused(seed):
+    with pytest.raises(ClarifyError, match=r"seed must be an integer in \[0, 2\*\*32\)"):
+        make_env("dial-turn", seed=seed)
+
+
+def test_fresh_metaworld_goals_are_seeded_and_not_the_fixed_variations():
+    import pickle
+
+    fresh = make_env("box-close", seed=0, goals="fresh")  # box-close resamples invalid goals: must terminate
+    fixed = make_env("box-close", seed=0, goals="fixed")
+    try:
+        variations = np.array([pickle.loads(task.data)["rand_vec"] for task in fresh._variations])
+        goals = np.array([fresh.reset(seed=s)[1]["goal"] for s in range(20)])
+        again = np.array([fresh.reset(seed=s)[1]["goal"] for s in range(20)])
+        np.testing.assert_array_equal(goals, again)  # a function of the reset seed
+        assert len(np.unique(goals, axis=0)) == 20
+        distance_to_fixed = np.abs(goals[:, None] - variations[None]).sum(-1).min(1)
+        assert (distance_to_fixed > 1e-6).all()
+        obs, info = fresh.reset(seed=3)
+        np.testing.assert_allclose(obs[-3:], info["goal"][-3:], atol=1e-6)  # the goal is what the policy sees
+        fixed_goals = np.array([fixed.reset(seed=s)[1]["goal"] for s in range(20)])
+        assert (np.abs(fixed_goals[:, None] - variations[None]).sum(-1).min(1) == 0).all()
+        # an explicit variation still works in the fresh setting
+        _, info = fresh.reset(options={"variation": 7})
+        assert info["variation"] == 7 and np.array_equal(info["goal"], variations[7])
+    finally:
+        fresh.close()
+        fixed.close()
 
 
 def test_metaworld_goal_observable_and_variations_differ():

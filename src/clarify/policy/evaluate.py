@@ -6,17 +6,24 @@ given (seed, num_envs), and independent of ``num_envs`` up to the floating-point
 ``act_fn`` on batches of different sizes. Metaworld scores the percentage of episodes with any
 success step (the paper's criterion); DMControl the mean episodic return. ``PolicyEvaluator``
 builds its environments once, for repeated evaluation during training.
+
+Metaworld goals (``goals``): ``"fresh"`` (the default) draws a new goal for every episode with
+Metaworld's own sampler, continuous and not limited to MT1's 50 variations, as the authors'
+environments do (``clarify.tasks.envs``); the draw is a function of the episode's reset seed, so
+every evaluation of a run plays the same goals. ``"fixed"`` draws each episode's goal from the 50
+MT1 variations of the evaluation seed.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
+from typing import Self
 
 import numpy as np
 
 from clarify.errors import ClarifyError
-from clarify.tasks import TaskSpec, get_task
-from clarify.tasks.envs import make_env
+from clarify.tasks import TaskSpec, check_seed, get_task
+from clarify.tasks.envs import Goals, make_env
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 """A deterministic policy on a batch of raw observations [n, obs_dim] -> actions [n, act_dim]."""
@@ -42,14 +49,18 @@ class PolicyEvaluator:
         seed: int = 0,
         num_envs: int | None = None,
         stop_on_success: bool = False,
+        goals: Goals = "fresh",
     ):
         self.spec = get_task(task) if isinstance(task, str) else task
         if episodes < 1:
             raise ClarifyError(f"evaluate_policy: episodes must be >= 1, got {episodes}")
-        self.episodes, self.seed, self.stop_on_success = episodes, seed, stop_on_success
+        if goals not in ("fresh", "fixed"):
+            raise ClarifyError(f"evaluate_policy: goals must be 'fresh' or 'fixed', got {goals!r}")
+        self.episodes, self.seed, self.stop_on_success = episodes, check_seed(seed, "evaluation seed"), stop_on_success
+        self.goals = goals
         self.num_envs = max(1, min(episodes, num_envs or 10))
         self.seeds = episode_seeds(seed, episodes)
-        self.envs = [make_env(self.spec, seed) for _ in range(self.num_envs)]
+        self.envs = [make_env(self.spec, seed, goals=goals) for _ in range(self.num_envs)]
         self.last_result: dict | None = None
 
     def __call__(self, act_fn: ActFn, step: int | None = None) -> float:
@@ -60,6 +71,7 @@ class PolicyEvaluator:
         returns = np.zeros(episodes)
         lengths = np.zeros(episodes, dtype=np.int64)
         successes = np.zeros(episodes, dtype=bool)
+        goals: list[list[float]] = [[] for _ in range(episodes)]
         observations = np.zeros((len(envs), spec.obs_dim), np.float32)
         running = [-1] * len(envs)  # the episode each env plays (-1: none left)
         next_episode = 0
@@ -68,7 +80,9 @@ class PolicyEvaluator:
             nonlocal next_episode
             if next_episode < episodes:
                 running[k] = next_episode
-                observations[k], _ = envs[k].reset(seed=int(self.seeds[next_episode]))
+                observations[k], info = envs[k].reset(seed=int(self.seeds[next_episode]))
+                if "goal" in info:
+                    goals[next_episode] = info["goal"].tolist()
                 next_episode += 1
             else:
                 running[k] = -1
@@ -101,6 +115,8 @@ class PolicyEvaluator:
             "returns": returns.tolist(),
             "lengths": lengths.tolist(),
         }
+        if spec.suite == "metaworld":
+            result["goals"] = goals
         if spec.metric == "success_rate":
             result["success_rate"] = 100.0 * float(successes.mean())
             result["successes"] = successes.tolist()
@@ -116,7 +132,7 @@ class PolicyEvaluator:
             env.close()
         self.envs = []
 
-    def __enter__(self) -> PolicyEvaluator:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -130,15 +146,17 @@ def evaluate_policy(
     seed: int = 0,
     num_envs: int | None = None,
     stop_on_success: bool = False,
+    goals: Goals = "fresh",
 ) -> dict:
     """Run ``episodes`` full episodes of ``act_fn`` on ``task``, ``num_envs`` (default up to 10)
     environments at a time, with one batched ``act_fn`` call per step.
 
     Returns ``{"task", "metric", "score", "episodes", "returns", "lengths"}`` plus
-    ``"success_rate"`` (percent) and ``"successes"`` on Metaworld, or ``"mean_return"`` on
-    DMControl; ``score`` is the task's metric. ``stop_on_success`` ends a Metaworld episode at its
+    ``"success_rate"`` (percent), ``"successes"`` and ``"goals"`` (each episode's task vector) on
+    Metaworld, or ``"mean_return"`` on DMControl; ``score`` is the task's metric. ``goals`` picks
+    fresh or MT1's fixed Metaworld goals (module docstring). ``stop_on_success`` ends a Metaworld episode at its
     first success step (the success rate is unchanged; returns then cover only the steps run).
     To evaluate repeatedly (e.g. during training) build a ``PolicyEvaluator`` once instead.
     """
-    with PolicyEvaluator(task, episodes, seed, num_envs, stop_on_success) as evaluator:
+    with PolicyEvaluator(task, episodes, seed, num_envs, stop_on_success, goals) as evaluator:
         return evaluator.run(act_fn)

@@ -2,44 +2,63 @@
 
 Every env returned here is a ``gymnasium.Env`` with float32 observations, actions in [-1, 1],
 the task's horizon as a time limit, and ``info["success"]`` (Metaworld only). Metaworld envs have
-the goal observable (as in LiRE's data) and draw one of the 50 task variations on each reset
-from the env's own seeded RNG; ``reset(options={"variation": k})`` picks variation k instead.
+the goal observable (as in LiRE's data). Where a reset's goal and object positions come from is
+the env's ``goals`` setting:
+
+- ``"fixed"``: one of MT1's 50 task variations (a set drawn once from the construction seed),
+  chosen by the env's seeded RNG on each reset;
+- ``"fresh"``: a new draw on every reset by Metaworld's own sampler (uniform over the task's reset
+  space, resampled until valid, as with Metaworld's unfrozen ``_freeze_rand_vec``), fed from the
+  env's seeded RNG, so goals are continuous and not limited to 50. This is how the authors'
+  environments (LiRE's ``make_metaworld_env``) reset.
+
+``reset(options={"variation": k})`` picks variation k in either setting; ``reset(seed=s)`` makes
+the reset's draw a function of ``s`` alone.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
 
-from clarify.tasks.registry import TaskSpec, get_task
+from clarify.tasks.registry import N_VARIATIONS, TaskSpec, check_seed, get_task
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-N_VARIATIONS = 50
-"""Metaworld's MT1 benchmark provides 50 goal/object variations per task."""
+__all__ = ["N_VARIATIONS", "DMCEnv", "Goals", "MetaworldEnv", "make_env"]
+
+Goals = Literal["fixed", "fresh"]
+"""Where a Metaworld reset's goal comes from (module docstring)."""
 
 
 class MetaworldEnv(gym.Env):
     """One Metaworld v3 task with explicit, seeded choice of the task variation."""
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: str = "corner"):
+    def __init__(
+        self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: str = "corner", goals: Goals = "fixed"
+    ):
         import metaworld
 
         benchmark = metaworld.MT1(spec.env_id, seed=seed)
         kwargs: dict[str, Any] = {}
         if render_size is not None:
-            kwargs = dict(render_mode="rgb_array", camera_name=camera, width=render_size, height=render_size)
+            kwargs = {"render_mode": "rgb_array", "camera_name": camera, "width": render_size, "height": render_size}
         self._env = benchmark.train_classes[spec.env_id](**kwargs)
         self._env.seed(seed)
         self._camera = camera
         self._variations = benchmark.train_tasks
+        self._env.set_task(self._variations[0])  # the goal-observable MT1 settings; each reset sets the goal
+        if goals not in ("fixed", "fresh"):
+            raise ValueError(f"goals must be 'fixed' or 'fresh', got {goals!r}")
+        self.goals = goals
         self.task = spec
         self.variation = -1
+        """The MT1 variation of the current episode; -1 for a fresh goal."""
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.act_dim,), np.float32)
         self.np_random = np.random.default_rng(seed)
@@ -49,11 +68,23 @@ class MetaworldEnv(gym.Env):
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
         options = options or {}
-        self.variation = int(options.get("variation", self.np_random.integers(len(self._variations))))
-        self._env.set_task(self._variations[self.variation])
-        obs, info = self._env.reset()
+        if "variation" in options or self.goals == "fixed":
+            self.variation = int(options.get("variation", self.np_random.integers(len(self._variations))))
+            self._env.set_task(self._variations[self.variation])  # freezes the env's goal to the variation's
+        else:
+            self.variation = -1
+            # Metaworld's own sampler (SawyerXYZEnv._get_state_rand_vec, unfrozen and seeded) with our generator.
+            self._env._freeze_rand_vec = False
+            self._env.seeded_rand_vec = True
+            self._env.np_random = self.np_random
+        obs, _ = self._env.reset()
         self._steps = 0
-        return obs.astype(np.float32), {"variation": self.variation}
+        return obs.astype(np.float32), {"variation": self.variation, "goal": self.goal}
+
+    @property
+    def goal(self) -> np.ndarray:
+        """The current episode's task vector (Metaworld's ``rand_vec``: goal and object positions)."""
+        return np.array(self._env._last_rand_vec, dtype=np.float64)
 
     def step(self, action):
         obs, reward, _, truncated, info = self._env.step(np.clip(action, -1.0, 1.0))
@@ -86,7 +117,7 @@ class MetaworldEnv(gym.Env):
 class DMCEnv(gym.Env):
     """A DMControl suite task with flattened observations (keys in the suite's order)."""
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: int = 0):
         from dm_control import suite
@@ -135,9 +166,13 @@ class DMCEnv(gym.Env):
         self._env.close()
 
 
-def make_env(task: str | TaskSpec, seed: int, render_size: int | None = None) -> MetaworldEnv | DMCEnv:
-    """Build a seeded env for ``task``; pass ``render_size`` to enable ``render()``."""
+def make_env(
+    task: str | TaskSpec, seed: int, render_size: int | None = None, goals: Goals = "fixed"
+) -> MetaworldEnv | DMCEnv:
+    """Build a seeded env for ``task``; pass ``render_size`` to enable ``render()``. ``goals`` is the
+    Metaworld goal setting (module docstring); DMControl tasks ignore it."""
     spec = get_task(task) if isinstance(task, str) else task
+    seed = check_seed(seed)
     if spec.suite == "metaworld":
-        return MetaworldEnv(spec, seed, render_size)
+        return MetaworldEnv(spec, seed, render_size, goals=goals)
     return DMCEnv(spec, seed, render_size)
