@@ -8,9 +8,9 @@ import time
 
 import numpy as np
 
+from clarify.configs import TeacherConfig
 from clarify.data import SegmentIndex
 from clarify.data.scripted import generate_scripted
-from clarify.configs import TeacherConfig
 from clarify.feedback import NO_COP, ScriptedTeacher, sample_queries
 from clarify.tasks import TASKS
 

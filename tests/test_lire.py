@@ -83,7 +83,9 @@ def test_default_quality_and_dmc_horizon(tmp_path):
 
 def test_rewards_and_dones_may_be_flat(tmp_path):
     rng = np.random.default_rng(3)
-    flat = {k: {"rewards": rng.uniform(size=1_000).astype(np.float32), "dones": np.zeros(1_000, bool)} for k in range(3)}
+    flat = {
+        k: {"rewards": rng.uniform(size=1_000).astype(np.float32), "dones": np.zeros(1_000, bool)} for k in range(3)
+    }
     write_lire_dir(tmp_path, "drawer-open", n=1_000, overrides=flat)
     dataset = import_lire(tmp_path, "drawer-open", quality=0.01)
     np.testing.assert_array_equal(dataset.rewards[:1_000], flat[0]["rewards"])
@@ -192,3 +194,89 @@ def test_non_finite_values(tmp_path):
 
 def test_unknown_task(tmp_path):
     assert_error(["unknown task"], tmp_path, "no-such-task", quality=0.01)
+
+
+def test_true_next_observations_are_kept(tmp_path):
+    buffers = write_lire_dir(tmp_path / "lire", "dial-turn", n=1_000)
+    for buffer in buffers:  # make s' at episode ends differ from any observation in the file
+        buffer_next = buffer["next_observations"]
+        buffer_next[499::500] += 100.0
+    for seed, buffer in enumerate(buffers):
+        with open(tmp_path / "lire" / lire_filename(seed), "wb") as f:
+            pickle.dump(buffer, f)
+    dataset = import_lire(tmp_path / "lire", "dial-turn", quality=0.01)
+    assert dataset.next_observations_recorded
+    expected = np.concatenate([b["next_observations"][:1_000] for b in buffers])
+    np.testing.assert_array_equal(dataset.next_observations, expected)
+    loaded = load_dataset(save_dataset(dataset, tmp_path / "d.h5"))
+    ends = loaded.episode_starts + loaded.episode_lengths - 1
+    np.testing.assert_array_equal(loaded.view().next_observations[ends], expected[ends])
+    assert (loaded.view().next_observations[ends] > 50).all()
+
+
+def test_actions_outside_the_action_space_are_refused(tmp_path):
+    actions = np.random.default_rng(0).uniform(-1, 1, (1_000, 4)).astype(np.float32) * 1000
+    write_lire_dir(tmp_path, "dial-turn", n=1_000, overrides={2: {"actions": actions}})
+    assert_error([lire_filename(2), "'actions'", "outside the action space"], tmp_path, "dial-turn", quality=0.01)
+
+
+class RunsCodeOnLoad:
+    """A pickle whose loading calls ``function(*args)``: what a hostile LiRE file would hold."""
+
+    def __init__(self, function, *args):
+        self.function, self.args = function, args
+
+    def __reduce__(self):
+        return self.function, self.args
+
+
+def _hostile_functions(marker):
+    import os
+
+    from numpy.testing._private.utils import runstring
+
+    return {
+        "numpy runstring": (runstring, (f"open({str(marker)!r}, 'w').write('owned')", {}),
+                            "numpy.testing._private.utils.runstring"),
+        "os.system": (os.system, (f"touch {marker}",), "posix.system"),
+        "builtins.eval": (eval, (f"open({str(marker)!r}, 'w')",), "builtins.eval"),
+        "numpy.load": (np.load, (str(marker),), "numpy.load"),
+    }
+
+
+@pytest.mark.parametrize("case", ["numpy runstring", "os.system", "builtins.eval", "numpy.load"])
+@pytest.mark.parametrize("where", ["top level", "inside the dict"])
+def test_a_pickle_that_would_run_code_is_refused_and_runs_nothing(tmp_path, case, where):
+    marker = tmp_path / "owned"
+    function, args, global_name = _hostile_functions(marker)[case]
+    write_lire_dir(tmp_path / "lire", "dial-turn", n=1_000)
+    path = tmp_path / "lire" / lire_filename(1)
+    with open(path, "rb") as f:
+        buffer = pickle.load(f)
+    payload = RunsCodeOnLoad(function, *args)
+    with open(path, "wb") as f:
+        pickle.dump(payload if where == "top level" else buffer | {"extra": payload}, f)
+    message = assert_error([str(path), "refusing to load", global_name], tmp_path / "lire", "dial-turn", quality=0.01)
+    assert "not a readable pickle" not in message
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_every_pickle_protocol_of_plain_arrays_loads(tmp_path, protocol):
+    buffers = write_lire_dir(tmp_path, "dial-turn", n=1_000)
+    for seed, buffer in enumerate(buffers):
+        with open(tmp_path / lire_filename(seed), "wb") as f:
+            pickle.dump(buffer, f, protocol=protocol)
+    dataset = import_lire(tmp_path, "dial-turn", quality=0.01)
+    np.testing.assert_array_equal(dataset.actions[:1_000], buffers[0]["actions"])
+
+
+def test_numpy_1_module_names_load(tmp_path):
+    """Pickles written by numpy 1 name ``numpy.core.multiarray._reconstruct`` (numpy 2: ``numpy._core``)."""
+    buffers = write_lire_dir(tmp_path, "dial-turn", n=1_000)
+    for seed, buffer in enumerate(buffers):
+        data = pickle.dumps(buffer, protocol=2).replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+        assert b"numpy.core.multiarray\n_reconstruct" in data
+        (tmp_path / lire_filename(seed)).write_bytes(data)
+    dataset = import_lire(tmp_path, "dial-turn", quality=0.01)
+    np.testing.assert_array_equal(dataset.observations[:1_000], buffers[0]["observations"])

@@ -19,7 +19,10 @@ from clarify.tasks import TASKS
 from clarify.tasks.envs import make_env
 
 TASK = "dial-turn"  # the fastest Metaworld task to simulate
-ARRAY_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "success", "qpos", "qvel", "variation")
+ARRAY_KEYS = (
+    "observations", "next_observations", "actions", "rewards", "terminals", "timeouts", "success", "qpos", "qvel",
+    "variation",
+)
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +39,8 @@ def test_tiny_dataset_layout(tiny):
     n = 4 * 500
     assert len(tiny) == n and tiny.n_episodes == 4
     assert tiny.observations.shape == (n, 39) and tiny.observations.dtype == np.float32
+    assert tiny.next_observations.shape == (n, 39) and tiny.next_observations.dtype == np.float32
+    assert tiny.next_observations_recorded
     assert tiny.actions.shape == (n, 4) and tiny.actions.dtype == np.float32
     assert tiny.rewards.shape == (n,) and tiny.rewards.dtype == np.float32
     assert tiny.success.shape == (n,) and tiny.success.dtype == np.bool_
@@ -61,6 +66,7 @@ def test_recorded_episode_replays_exactly(tiny):
         np.testing.assert_array_equal(qpos, tiny.qpos[t])
         np.testing.assert_array_equal(qvel, tiny.qvel[t])
         obs, reward, _, _, info = env.step(tiny.actions[t])
+        np.testing.assert_array_equal(obs, tiny.next_observations[t])  # the env's s', also at the last step
         assert np.float32(reward) == tiny.rewards[t]
         assert info["success"] == tiny.success[t]
     assert not np.array_equal(tiny.qpos[episode][0], tiny.qpos[episode][-1])
@@ -141,8 +147,24 @@ def test_every_metaworld_task_is_calibrated():
         (dict(task=TASK, episodes=0), "episodes"),
         (dict(task=TASK, workers=0), "workers"),
         (dict(task=TASK, seed=-1), "seed"),
+        (dict(task=TASK, seed=2**32), "seed"),
+        (dict(task=TASK, seed=2**32, workers=2), "seed"),  # used to re-spawn a failing worker forever
+        (dict(task=TASK, seed=2**64), "seed"),
+        (dict(task=TASK, seed=1.5), "seed"),
     ],
 )
 def test_bad_arguments(kwargs, message):
     with pytest.raises(ClarifyError, match=message):
         generate_scripted(progress=False, **kwargs)
+
+
+def test_the_largest_seed_is_accepted():
+    dataset = generate_scripted(TASK, episodes=1, seed=2**32 - 1, workers=1, progress=False)
+    assert dataset.seed == 2**32 - 1 and len(dataset) == 500
+
+
+def test_next_observations_continue_the_episode(tiny):
+    inner = np.flatnonzero(~tiny.timeouts)
+    np.testing.assert_array_equal(tiny.next_observations[inner], tiny.observations[inner + 1])
+    ends = np.flatnonzero(tiny.timeouts)
+    assert not np.array_equal(tiny.next_observations[ends], tiny.observations[ends])

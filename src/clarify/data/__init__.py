@@ -4,4 +4,4 @@ from clarify.data.dataset import OfflineDataset, TransitionView
 from clarify.data.io import load_dataset, save_dataset
 from clarify.data.segments import SegmentIndex
 
-__all__ = ["OfflineDataset", "TransitionView", "SegmentIndex", "load_dataset", "save_dataset"]
+__all__ = ["OfflineDataset", "SegmentIndex", "TransitionView", "load_dataset", "save_dataset"]

@@ -9,6 +9,12 @@ import numpy as np
 from clarify.errors import ClarifyError
 from clarify.tasks import TaskSpec, get_task
 
+ACTION_LIMIT = 1.0
+"""Every task's actions lie in [-1, 1] (``clarify.tasks.envs``)."""
+ACTION_TOLERANCE = 1e-4
+"""Slack on ACTION_LIMIT for stored actions: float32 rounding of clipped or rescaled actions stays far
+below it, while any real unit or scaling mistake (x1.01 and up) exceeds it."""
+
 
 @dataclass(frozen=True)
 class TransitionView:
@@ -47,6 +53,10 @@ class OfflineDataset:
     terminals: np.ndarray
     timeouts: np.ndarray
     success: np.ndarray | None = None
+    next_observations: np.ndarray | None = None
+    """s' of each transition as the env returned it (D4RL's ``next_observations``), also at an
+    episode's last step. Given as None (files written before the key existed), it is filled in
+    with the next row's observation, repeating s_T at an episode's last step."""
     source: str = "unknown"
     quality: float = float("nan")
     seed: int = -1
@@ -57,6 +67,8 @@ class OfflineDataset:
     """Optional Metaworld task variation per transition, for rendering."""
     episode_starts: np.ndarray = field(init=False, repr=False)
     episode_lengths: np.ndarray = field(init=False, repr=False)
+    next_observations_recorded: bool = field(init=False)
+    """Whether ``next_observations`` holds the env's true s' (False: the shifted fallback)."""
 
     def __post_init__(self) -> None:
         ends = np.flatnonzero(self.timeouts | self.terminals)
@@ -65,6 +77,13 @@ class OfflineDataset:
             raise ClarifyError("dataset: the last transition must end an episode (timeouts or terminals)")
         self.episode_starts = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
         self.episode_lengths = (ends + 1 - self.episode_starts).astype(np.int64)
+        self.next_observations_recorded = self.next_observations is not None
+        if self.next_observations is None:
+            self.next_observations = _shifted_next_observations(self.observations, ends)
+        elif self.next_observations.shape != self.observations.shape:
+            raise ClarifyError(
+                f"dataset: next_observations {self.next_observations.shape} != observations {self.observations.shape}"
+            )
 
     @property
     def spec(self) -> TaskSpec:
@@ -76,16 +95,6 @@ class OfflineDataset:
     @property
     def n_episodes(self) -> int:
         return len(self.episode_starts)
-
-    @property
-    def next_observations(self) -> np.ndarray:
-        """s' for each transition; an episode's last step repeats its own state (no bootstrap needed:
-        Metaworld has no terminals and the last step of a truncated episode is never a target)."""
-        nxt = np.empty_like(self.observations)
-        nxt[:-1] = self.observations[1:]
-        ends = self.episode_starts + self.episode_lengths - 1
-        nxt[ends] = self.observations[ends]
-        return nxt
 
     @property
     def r_avg(self) -> float:
@@ -107,7 +116,7 @@ class OfflineDataset:
             task=self.task,
             observations=self.observations,
             actions=self.actions,
-            next_observations=self.next_observations,
+            next_observations=self.next_observations,  # type: ignore[arg-type]  # never None after __post_init__
             timeouts=self.timeouts,
             terminals=self.terminals,
             episode_starts=self.episode_starts,
@@ -140,6 +149,27 @@ class OfflineDataset:
             "episode_success_rate": None if success is None else float(success.mean()),
             "has_physics_state": self.qpos is not None,
         }
+
+
+def _shifted_next_observations(observations: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """The next row's observation; an episode's last step repeats its own state (the fallback for
+    files without ``next_observations``)."""
+    nxt = np.empty_like(observations)
+    nxt[:-1] = observations[1:]
+    nxt[ends] = observations[ends]
+    return nxt
+
+
+def action_range_problem(actions: np.ndarray) -> str | None:
+    """What is wrong with ``actions`` outside every task's action space [-1, 1] (+- ACTION_TOLERANCE), or None."""
+    outside = np.abs(actions) > ACTION_LIMIT + ACTION_TOLERANCE
+    if not outside.any():
+        return None
+    row = int(np.argwhere(outside)[0][0])
+    return (
+        f"{int(outside.sum())} value(s) outside the action space [-{ACTION_LIMIT:g}, {ACTION_LIMIT:g}] "
+        f"(largest |a| = {float(np.abs(actions).max()):.4g}), first at row {row}"
+    )
 
 
 def _timesteps(starts: np.ndarray, lengths: np.ndarray, n: int) -> np.ndarray:

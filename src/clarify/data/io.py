@@ -1,24 +1,35 @@
 """HDF5 dataset files (DESIGN.md's contract) and their validation.
 
-Every way a file can be malformed becomes one ``ClarifyError`` naming the file and the field.
+Every way a file can be malformed becomes one ``ClarifyError`` naming the file and the field, and
+so does every OS error while writing one. A file is built in memory and then written through a
+temp file in the same directory, renamed into place: a full disk or a kill never leaves a
+half-written dataset, nor a ``.tmp`` file, and HDF5 never writes to disk itself (on a full disk it
+fails inside its own cache and can crash the interpreter at exit).
 """
 
 from __future__ import annotations
 
+import io
+import logging
 import os
+import tempfile
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from clarify.data.dataset import OfflineDataset
+from clarify.data.dataset import OfflineDataset, action_range_problem
 from clarify.errors import ClarifyError
-from clarify.tasks import get_task
+from clarify.tasks import SEED_LIMIT, get_task
+from clarify.tasks.registry import N_VARIATIONS
 
 FORMAT_VERSION = 1
 
 _REQUIRED = {
-    # key: (dtype kind, ndim)
+    # key: (dtype, ndim)
     "observations": (np.float32, 2),
     "actions": (np.float32, 2),
     "rewards": (np.float32, 1),
@@ -26,42 +37,104 @@ _REQUIRED = {
     "timeouts": (np.bool_, 1),
 }
 _OPTIONAL = {
+    "next_observations": (np.float32, 2),
     "success": (np.bool_, 1),
     "infos/qpos": (np.float64, 2),
     "infos/qvel": (np.float64, 2),
     "infos/variation": (np.int16, 1),
 }
 _ATTRS = ("task", "source", "quality", "seed", "format_version")
+_VIRTUAL_FILE_SYSTEMS = ("/proc", "/sys")
+
+logger = logging.getLogger(__name__)
+
+
+def check_writable(path: str | os.PathLike) -> Path:
+    """Make sure a file can be written at ``path`` before any long work starts.
+
+    Creates the parent directory if needed and creates and removes a temp file there. Raises a
+    one-line ``ClarifyError`` naming the path when ``path`` is an existing directory, a parent is a
+    file, it lies inside /proc or /sys, or the directory is not writable.
+    """
+    path = Path(path)
+    absolute = Path(os.path.abspath(path))
+    if any(absolute == Path(root) or Path(root) in absolute.parents for root in _VIRTUAL_FILE_SYSTEMS):
+        root = absolute.parts[0] + absolute.parts[1]
+        raise ClarifyError(f"{path}: inside {root}, a virtual file system; choose another path")
+    if path.is_dir():
+        raise ClarifyError(f"{path}: is a directory, expected a file path")
+    parent = absolute.parent
+    blocking = next((p for p in [parent, *parent.parents] if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise ClarifyError(f"{path}: {blocking} is a file, not a directory")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".check", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ClarifyError(f"{path}: cannot write there ({_os_reason(exc)})") from None
+    return path
 
 
 def save_dataset(dataset: OfflineDataset, path: str | os.PathLike) -> Path:
-    """Write ``dataset`` atomically (a temp file renamed into place, so nothing is half-written)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    """Write ``dataset`` atomically; any OS error (full disk, permissions) is one ``ClarifyError``."""
+    path = check_writable(path)
     arrays = {
         "observations": dataset.observations,
         "actions": dataset.actions,
         "rewards": dataset.rewards,
         "terminals": dataset.terminals,
         "timeouts": dataset.timeouts,
+        "next_observations": dataset.next_observations if dataset.next_observations_recorded else None,
         "success": dataset.success,
         "infos/qpos": dataset.qpos,
         "infos/qvel": dataset.qvel,
         "infos/variation": dataset.variation,
     }
     specs = _REQUIRED | _OPTIONAL
-    with h5py.File(tmp, "w") as f:
-        for key, value in arrays.items():
-            if value is not None:
-                f.create_dataset(key, data=np.asarray(value, specs[key][0]), compression="gzip", compression_opts=1)
-        f.attrs["task"] = dataset.task
-        f.attrs["source"] = dataset.source
-        f.attrs["quality"] = float(dataset.quality)
-        f.attrs["seed"] = int(dataset.seed)
-        f.attrs["format_version"] = FORMAT_VERSION
-    os.replace(tmp, path)
+    image = io.BytesIO()  # the whole (compressed) file in memory first: see the module docstring
+    try:
+        with h5py.File(image, "w") as f:
+            for key, value in arrays.items():
+                if value is not None:
+                    f.create_dataset(key, data=np.asarray(value, specs[key][0]), compression="gzip", compression_opts=1)
+            f.attrs["task"] = dataset.task
+            f.attrs["source"] = dataset.source
+            f.attrs["quality"] = float(dataset.quality)
+            f.attrs["seed"] = int(dataset.seed)
+            f.attrs["format_version"] = FORMAT_VERSION
+    except OSError as exc:
+        raise ClarifyError(f"{path}: cannot write ({_os_reason(exc)})") from None
+    write_atomically(path, image.getbuffer())
     return path
+
+
+@contextmanager
+def replacing(path: Path) -> Iterator[Path]:
+    """A temp path next to ``path`` (same extension) for the caller to write; renamed onto ``path``
+    when the block ends, removed on any error. An OS error (a full disk included) becomes one
+    ``ClarifyError`` naming ``path``."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise ClarifyError(f"{path}: cannot write ({_os_reason(exc)})") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_atomically(path: Path, data: bytes | memoryview) -> None:
+    """Write ``data`` to ``path`` through a temp file (``replacing``), synced to disk before the rename."""
+    with replacing(path) as tmp, open(tmp, "xb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _os_reason(exc: OSError) -> str:
+    return exc.strerror or _first_line(exc)
 
 
 def load_dataset(path: str | os.PathLike) -> OfflineDataset:
@@ -100,6 +173,10 @@ def _read(f: h5py.File, path: Path) -> OfflineDataset:
     except ClarifyError as exc:
         raise fail("attribute 'task'", str(exc)) from None
 
+    seed = int(f.attrs["seed"])
+    if not -1 <= seed < SEED_LIMIT:
+        raise fail("attribute 'seed'", f"is {seed}, expected -1 (unknown) or a seed in [0, 2**32)")
+
     arrays: dict[str, np.ndarray] = {}
     for key, (dtype, ndim) in (_REQUIRED | _OPTIONAL).items():
         if key not in f:
@@ -121,15 +198,40 @@ def _read(f: h5py.File, path: Path) -> OfflineDataset:
     for key, value in arrays.items():
         if len(value) != n:
             raise fail(f"'{key}'", f"has {len(value)} rows, 'observations' has {n}")
-    expected_dims = {"observations": spec.obs_dim, "actions": spec.act_dim}
-    for key, dim in expected_dims.items():
-        if arrays[key].shape[1] != dim:
-            raise fail(f"'{key}'", f"shape {arrays[key].shape}, task {spec.name} needs (N, {dim})")
-    for key in ("observations", "actions", "rewards"):
+    widths = {
+        "observations": (spec.obs_dim, "task"),
+        "next_observations": (spec.obs_dim, "task"),
+        "actions": (spec.act_dim, "task"),
+        "infos/qpos": (spec.nq, "the simulator's nq for"),
+        "infos/qvel": (spec.nv, "the simulator's nv for"),
+    }
+    for key, (width, what) in widths.items():
+        if key in arrays and arrays[key].shape[1] != width:
+            raise fail(f"'{key}'", f"shape {arrays[key].shape}, {what} {spec.name} needs (N, {width})")
+    if ("infos/qpos" in arrays) != ("infos/qvel" in arrays):
+        present, absent = ("infos/qpos", "infos/qvel") if "infos/qpos" in arrays else ("infos/qvel", "infos/qpos")
+        raise fail(f"'{absent}'", f"missing, but '{present}' is present (a physics state needs both)")
+    for key in ("observations", "next_observations", "actions", "rewards", "infos/qpos", "infos/qvel"):
+        if key not in arrays:
+            continue
         bad = ~np.isfinite(arrays[key])
         if bad.any():
             row = int(np.argwhere(bad)[0][0])
             raise fail(f"'{key}'", f"{int(bad.sum())} non-finite value(s), first at row {row}")
+    if problem := action_range_problem(arrays["actions"]):
+        raise fail("'actions'", problem)
+    if "infos/variation" in arrays:
+        variation = arrays["infos/variation"]
+        if spec.suite != "metaworld":
+            raise fail("'infos/variation'", f"present, but {spec.name} has no task variations")
+        outside = (variation < 0) | (variation >= N_VARIATIONS)
+        if outside.any():
+            row = int(np.argmax(outside))
+            raise fail(
+                "'infos/variation'",
+                f"{int(outside.sum())} value(s) outside 0..{N_VARIATIONS - 1} (MT1's variations), "
+                f"first at row {row}: {int(variation[row])}",
+            )
 
     ends = arrays["timeouts"] | arrays["terminals"]
     if not ends[-1]:
@@ -144,6 +246,12 @@ def _read(f: h5py.File, path: Path) -> OfflineDataset:
         )
     if spec.suite == "metaworld" and arrays["terminals"].any():
         raise fail("'terminals'", "Metaworld episodes end by truncation only, but terminals are set")
+    if "next_observations" not in arrays:
+        logger.warning(
+            "%s: no 'next_observations' (a file from before the key existed): s' is the next row's "
+            "observation, and an episode's last step repeats its own state",
+            path,
+        )
 
     quality = float(f.attrs["quality"])
     source = f.attrs["source"]
@@ -155,9 +263,10 @@ def _read(f: h5py.File, path: Path) -> OfflineDataset:
         terminals=arrays["terminals"],
         timeouts=arrays["timeouts"],
         success=arrays.get("success"),
+        next_observations=arrays.get("next_observations"),
         source=source.decode() if isinstance(source, bytes) else str(source),
         quality=quality,
-        seed=int(f.attrs["seed"]),
+        seed=seed,
         qpos=arrays.get("infos/qpos"),
         qvel=arrays.get("infos/qvel"),
         variation=arrays.get("infos/variation"),

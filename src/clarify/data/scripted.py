@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from clarify.data.dataset import OfflineDataset
 from clarify.errors import ClarifyError
-from clarify.tasks import TaskSpec, get_task
+from clarify.tasks import TaskSpec, check_seed, get_task
 from clarify.tasks.envs import N_VARIATIONS, make_env
 
 N_RUNS = 3
@@ -171,6 +171,7 @@ def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -
     qpos0, qvel0 = env.physics_state()
     out = {
         "observations": np.empty((horizon, spec.obs_dim), np.float32),
+        "next_observations": np.empty((horizon, spec.obs_dim), np.float32),
         "actions": np.empty((horizon, act_dim), np.float32),
         "rewards": np.empty(horizon, np.float32),
         "success": np.empty(horizon, bool),
@@ -187,6 +188,7 @@ def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -
             action = expert_action + offset + gaussian[t]
         action = np.clip(action, -1.0, 1.0).astype(np.float32)
         obs, reward, _, truncated, info = env.step(action)
+        out["next_observations"][t] = obs  # the env's true s', also after the last step
         out["actions"][t] = action
         out["rewards"][t] = reward
         out["success"][t] = info["success"]
@@ -212,15 +214,21 @@ def _make_roller(task: str, seed: int):
 
 _worker_roller = None
 """The roller of a pool worker process, built once by the pool initialiser."""
+_worker_setup_error: str | None = None
 
 
 def _init_worker(task: str, seed: int) -> None:
-    global _worker_roller
-    _ignore_expert_warnings()
-    _worker_roller = _make_roller(task, seed)
+    global _worker_roller, _worker_setup_error
+    try:
+        _ignore_expert_warnings()
+        _worker_roller = _make_roller(task, seed)
+    except Exception as exc:  # noqa: BLE001  # raising here would make the pool re-spawn the worker forever
+        _worker_setup_error = f"{type(exc).__name__}: {exc}"
 
 
 def _rollout_in_worker(plan: EpisodePlan) -> dict[str, np.ndarray]:
+    if _worker_roller is None:
+        raise RuntimeError(f"scripted-data worker could not start ({_worker_setup_error})")
     return _worker_roller(plan)
 
 
@@ -232,8 +240,7 @@ def _check_arguments(spec: TaskSpec, quality: float, episodes: int | None, seed:
         raise ClarifyError(f"quality must be in (0, {max_quality:g}] (a run has {RUN_STEPS:,} steps), got {quality}")
     if episodes is not None and episodes < 1:
         raise ClarifyError(f"episodes must be >= 1, got {episodes}")
-    if seed < 0:
-        raise ClarifyError(f"seed must be >= 0, got {seed}")
+    check_seed(seed)  # before any worker starts: a pool whose initialiser fails re-spawns it forever
     if workers < 1:
         raise ClarifyError(f"workers must be >= 1, got {workers}")
 
@@ -284,6 +291,7 @@ def generate_scripted(
     return OfflineDataset(
         task=spec.name,
         observations=arrays["observations"],
+        next_observations=arrays["next_observations"],
         actions=arrays["actions"],
         rewards=arrays["rewards"],
         terminals=np.zeros_like(timeouts),

@@ -28,7 +28,7 @@ class SegmentIndex:
         self.starts = (first + offset).astype(np.int64)
 
     @classmethod
-    def of(cls, data, length: int = DEFAULT_SEGMENT_LENGTH) -> "SegmentIndex":
+    def of(cls, data, length: int = DEFAULT_SEGMENT_LENGTH) -> SegmentIndex:
         """Index for an ``OfflineDataset`` or ``TransitionView``."""
         return cls(data.episode_starts, data.episode_lengths, length)
 
