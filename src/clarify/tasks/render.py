@@ -38,26 +38,3 @@ def render_states(
     finally:
         env.close()
 
-
-def render_actions(
-    task: str | TaskSpec,
-    actions: np.ndarray,
-    seed: int = 0,
-    variation: int | None = None,
-    size: int = 128,
-    first_frame: int = 0,
-) -> np.ndarray:
-    """Frames of replaying ``actions`` from a seeded reset; frames before ``first_frame`` are skipped."""
-    spec = get_task(task) if isinstance(task, str) else task
-    env = make_env(spec, seed=seed, render_size=size)
-    try:
-        options = {"variation": int(variation)} if variation is not None and spec.suite == "metaworld" else None
-        env.reset(seed=seed, options=options)
-        frames = []
-        for t, action in enumerate(actions):
-            if t >= first_frame:
-                frames.append(env.render())
-            env.step(action)
-        return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
-    finally:
-        env.close()
