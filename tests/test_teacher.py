@@ -6,7 +6,6 @@ from clarify.data import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback import ScriptedTeacher, sample_queries
 from clarify.feedback.labels import Label
-
 from conftest import synthetic_dataset
 
 H = 4
