@@ -314,6 +314,9 @@ class Run:
         resumed_step = int(resume["step"]) if resume else 0
         self.dir.drop_metrics(lambda r: r.get("event") == "eval" and r.get("step", 0) > resumed_step)
 
+        def on_checkpoint(state: dict) -> None:
+            self.dir.save_checkpoint(POLICY_CHECKPOINT, state)
+
         def on_eval(step: int, score: float, losses: dict) -> None:
             self.dir.log("eval", step=step, score=score, **{f"policy_{k}": v for k, v in losses.items()})
             self._scalar(f"policy/{spec.metric}", score, step)
@@ -324,7 +327,7 @@ class Run:
                              stop_on_success=True) as evaluate:
             result = parts.policy.learn(
                 rewards, self.buffer.queries, self.buffer.label, evaluate, on_eval,
-                resume=resume, on_checkpoint=lambda state: self.dir.save_checkpoint(POLICY_CHECKPOINT, state),
+                resume=resume, on_checkpoint=on_checkpoint,
                 progress=self.progress,
             )
         save_torch(self.dir.checkpoints / "policy.pt", result.policy.state_dict())

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 from typing import Callable
 
 import numpy as np
@@ -33,12 +32,16 @@ class IQLLearner:
     ) -> PolicyResult:
         assert rewards is not None, "IQL learns from a relabelled reward"
         view = self.view
-        extra = {}
+        # TEMPORARY until train_iql's resume API lands (issue 8.4).
+        import inspect
+
+        extra: dict = {}
         if "resume" in inspect.signature(train_iql).parameters:
             extra = {"resume": resume, "on_checkpoint": on_checkpoint}
         result = train_iql(
             view.observations, view.actions, rewards, view.next_observations, view.terminals, self.config,
-            device=self.device, seed=self.seed, evaluate=evaluate, on_eval=on_eval, progress=progress, **extra,
+            device=self.device, seed=self.seed, evaluate=lambda act, step: evaluate(act), on_eval=on_eval,
+            progress=progress, **extra,
         )
         self.matmul_dtype = getattr(result, "matmul_dtype", None)
         return PolicyResult(result.policy, [(int(s), float(v)) for s, v in result.curve])
