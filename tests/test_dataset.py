@@ -259,7 +259,7 @@ def test_a_full_disk_is_one_error_no_crash_no_temp_file(tmp_path):
     script = FULL_DISK_SCRIPT.format(tests=str(Path(__file__).parent), path=str(target))
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.startswith(f"refused: {target}: cannot write") and done.stdout.count("\n") == 1
+    assert done.stdout.startswith(f"refused: {target}: File too large") and done.stdout.count("\n") == 1
     assert "Traceback" not in done.stderr
     assert sorted(p.name for p in target.parent.iterdir()) == []
 
@@ -277,8 +277,8 @@ def _unwritable_cases(tmp_path):
     (tmp_path / "a_file").write_text("x")
     return {
         "existing directory": (tmp_path / "a_dir", "is a directory"),
-        "parent is a file": (tmp_path / "a_file" / "d.h5", "a_file is a file, not a directory"),
-        "grandparent is a file": (tmp_path / "a_file" / "sub" / "d.h5", "a_file is a file, not a directory"),
+        "parent is a file": (tmp_path / "a_file" / "d.h5", "a_file is not a directory"),
+        "grandparent is a file": (tmp_path / "a_file" / "sub" / "d.h5", "a_file is not a directory"),
         "inside /proc": ("/proc/self/d.h5", "inside /proc"),
         "inside /sys": ("/sys/d.h5", "inside /sys"),
     }
@@ -299,7 +299,6 @@ def test_check_writable_refuses_unwritable_places(tmp_path, case):
 
 def test_check_writable_refuses_a_directory_without_permission(tmp_path, monkeypatch):
     import os
-    import tempfile
 
     from clarify.data.io import check_writable
 
@@ -309,8 +308,8 @@ def test_check_writable_refuses_a_directory_without_permission(tmp_path, monkeyp
         def denied(*args, **kwargs):
             raise PermissionError(13, "Permission denied")
 
-        monkeypatch.setattr(tempfile, "mkstemp", denied)
+        monkeypatch.setattr(os, "open", denied)
     else:
         locked.chmod(0o500)
-    with pytest.raises(ClarifyError, match="cannot write there \\(Permission denied\\)"):
+    with pytest.raises(ClarifyError, match="not writable \\(Permission denied\\)"):
         check_writable(locked / "d.h5")

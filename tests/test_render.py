@@ -130,6 +130,6 @@ def test_a_failed_write_leaves_no_file(tmp_path, recorded, monkeypatch):
 
     monkeypatch.setattr(imageio, "mimwrite", no_space)
     out = tmp_path / "clip.mp4"
-    with pytest.raises(ClarifyError, match="clip.mp4: cannot write \\(No space left on device\\)"):
+    with pytest.raises(ClarifyError, match="clip.mp4: No space left on device"):
         write_render(recorded, 0, 3, out, size=16)
     assert list(tmp_path.iterdir()) == []

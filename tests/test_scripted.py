@@ -168,3 +168,25 @@ def test_next_observations_continue_the_episode(tiny):
     np.testing.assert_array_equal(tiny.next_observations[inner], tiny.observations[inner + 1])
     ends = np.flatnonzero(tiny.timeouts)
     assert not np.array_equal(tiny.next_observations[ends], tiny.observations[ends])
+
+
+def test_generate_to_file_holds_a_lock_and_checks_the_output_first(tmp_path, monkeypatch):
+    import clarify.data.scripted as scripted
+    from clarify.runs import RunLock
+
+    out = tmp_path / "data" / "d.h5"
+    dataset = scripted.generate_scripted_file(TASK, out, episodes=1, seed=3, workers=1, progress=False)
+    assert_same_arrays(load_dataset(out), dataset)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["d.h5"]  # no lock or temp file left
+
+    def must_not_generate(*args, **kwargs):
+        raise AssertionError("generated before checking the output")
+
+    monkeypatch.setattr(scripted, "generate_scripted", must_not_generate)
+    with RunLock(out, directory=False), pytest.raises(ClarifyError, match="d.h5 is in use by pid"):
+        scripted.generate_scripted_file(TASK, out, episodes=1, progress=False)
+    with pytest.raises(ClarifyError, match="is a directory"):
+        scripted.generate_scripted_file(TASK, tmp_path, episodes=1, progress=False)
+    with pytest.raises(ClarifyError, match="seed"):
+        scripted.generate_scripted_file(TASK, tmp_path / "new" / "d.h5", episodes=1, seed=2**32, progress=False)
+    assert not (tmp_path / "new").exists()

@@ -2,9 +2,9 @@
 
 Every way a file can be malformed becomes one ``ClarifyError`` naming the file and the field, and
 so does every OS error while writing one. A file is built in memory and then written through a
-temp file in the same directory, renamed into place: a full disk or a kill never leaves a
-half-written dataset, nor a ``.tmp`` file, and HDF5 never writes to disk itself (on a full disk it
-fails inside its own cache and can crash the interpreter at exit).
+temp file in the same directory, renamed into place (``clarify.runs.atomic_write``): a full disk or
+a kill never leaves a half-written dataset, nor a ``.tmp`` file, and HDF5 never writes to disk
+itself (on a full disk it fails inside its own cache and can crash the interpreter at exit).
 """
 
 from __future__ import annotations
@@ -12,15 +12,12 @@ from __future__ import annotations
 import io
 import logging
 import os
-import tempfile
-import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from clarify import runs
 from clarify.data.dataset import OfflineDataset, action_range_problem
 from clarify.errors import ClarifyError
 from clarify.tasks import SEED_LIMIT, get_task
@@ -50,35 +47,27 @@ logger = logging.getLogger(__name__)
 
 
 def check_writable(path: str | os.PathLike) -> Path:
-    """Make sure a file can be written at ``path`` before any long work starts.
+    """Make sure the dataset file ``path`` can be written before any long work starts.
 
-    Creates the parent directory if needed and creates and removes a temp file there. Raises a
-    one-line ``ClarifyError`` naming the path when ``path`` is an existing directory, a parent is a
-    file, it lies inside /proc or /sys, or the directory is not writable.
+    Creates the parent directory if needed and writes and removes a probe file there
+    (``clarify.runs.check_writable``). Raises a one-line ``ClarifyError`` naming the path when
+    ``path`` is an existing directory, a parent is a file, it lies inside /proc or /sys, or the
+    directory is not writable.
     """
     path = Path(path)
     absolute = Path(os.path.abspath(path))
     if any(absolute == Path(root) or Path(root) in absolute.parents for root in _VIRTUAL_FILE_SYSTEMS):
         root = absolute.parts[0] + absolute.parts[1]
         raise ClarifyError(f"{path}: inside {root}, a virtual file system; choose another path")
-    if path.is_dir():
-        raise ClarifyError(f"{path}: is a directory, expected a file path")
-    parent = absolute.parent
-    blocking = next((p for p in [parent, *parent.parents] if p.exists() and not p.is_dir()), None)
-    if blocking is not None:
-        raise ClarifyError(f"{path}: {blocking} is a file, not a directory")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".check", dir=parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise ClarifyError(f"{path}: cannot write there ({_os_reason(exc)})") from None
-    return path
+    return runs.check_writable(path, directory=False)
 
 
 def save_dataset(dataset: OfflineDataset, path: str | os.PathLike) -> Path:
-    """Write ``dataset`` atomically; any OS error (full disk, permissions) is one ``ClarifyError``."""
+    """Write ``dataset`` atomically; any OS error (full disk, permissions) is one ``ClarifyError``.
+
+    The caller that generates a dataset holds ``clarify.runs.RunLock(path, directory=False)``
+    around generation and saving (``clarify.data.scripted.generate_scripted_file``).
+    """
     path = check_writable(path)
     arrays = {
         "observations": dataset.observations,
@@ -104,37 +93,9 @@ def save_dataset(dataset: OfflineDataset, path: str | os.PathLike) -> Path:
             f.attrs["quality"] = float(dataset.quality)
             f.attrs["seed"] = int(dataset.seed)
             f.attrs["format_version"] = FORMAT_VERSION
-    except OSError as exc:
-        raise ClarifyError(f"{path}: cannot write ({_os_reason(exc)})") from None
-    write_atomically(path, image.getbuffer())
-    return path
-
-
-@contextmanager
-def replacing(path: Path) -> Iterator[Path]:
-    """A temp path next to ``path`` (same extension) for the caller to write; renamed onto ``path``
-    when the block ends, removed on any error. An OS error (a full disk included) becomes one
-    ``ClarifyError`` naming ``path``."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise ClarifyError(f"{path}: cannot write ({_os_reason(exc)})") from None
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_atomically(path: Path, data: bytes | memoryview) -> None:
-    """Write ``data`` to ``path`` through a temp file (``replacing``), synced to disk before the rename."""
-    with replacing(path) as tmp, open(tmp, "xb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _os_reason(exc: OSError) -> str:
-    return exc.strerror or _first_line(exc)
+    except OSError as error:
+        raise runs.os_error(path, error) from None
+    return runs.atomic_write(path, lambda tmp: tmp.write_bytes(image.getbuffer()))
 
 
 def load_dataset(path: str | os.PathLike) -> OfflineDataset:

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from clarify.data.dataset import OfflineDataset
-from clarify.data.io import check_writable, replacing
+from clarify.data.io import check_writable
 from clarify.errors import ClarifyError
+from clarify.runs import atomic_write
 from clarify.tasks.render import render_states
 
 FORMATS = (".png", ".mp4", ".gif")
@@ -93,7 +94,7 @@ def write_render(
         frames = _render_rows(dataset, rows, size)
     else:
         frames = _render_rows(dataset, np.arange(start, start + length), size)
-    with replacing(out) as tmp:
+    def write(tmp: Path) -> None:
         if suffix == ".png":
             imageio.imwrite(tmp, np.concatenate(list(frames), axis=1), format="png")
         elif suffix == ".mp4":
@@ -104,4 +105,6 @@ def write_render(
             )
         else:
             imageio.mimwrite(tmp, list(frames), format="GIF", duration=1000 / fps, loop=0)
+
+    atomic_write(out, write)
     return len(frames)

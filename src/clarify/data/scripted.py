@@ -22,6 +22,7 @@ The Metaworld variation of an episode indexes the variations of ``make_env(task,
 from __future__ import annotations
 
 import multiprocessing
+import os
 import warnings
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from tqdm.auto import tqdm
 
 from clarify.data.dataset import OfflineDataset
 from clarify.errors import ClarifyError
+from clarify.runs import RunLock
 from clarify.tasks import TaskSpec, check_seed, get_task
 from clarify.tasks.envs import N_VARIATIONS, make_env
 
@@ -304,3 +306,26 @@ def generate_scripted(
         qvel=arrays["qvel"],
         variation=arrays["variation"],
     )
+
+
+def generate_scripted_file(
+    task: str,
+    out: str | os.PathLike,
+    quality: float | None = None,
+    episodes: int | None = None,
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+) -> OfflineDataset:
+    """``generate_scripted`` into the dataset file ``out``: arguments and the output location are
+    checked before any episode runs, and ``<out>.lock`` is held while generating and saving, so a
+    second writer of the same file is refused in one line naming the holder."""
+    from clarify.data.io import check_writable, save_dataset
+
+    spec = get_task(task)
+    _check_arguments(spec, spec.paper_quality if quality is None else float(quality), episodes, seed, workers)
+    out = check_writable(out)
+    with RunLock(out, directory=False):
+        dataset = generate_scripted(spec.name, quality, episodes, seed, workers, progress)
+        save_dataset(dataset, out)
+    return dataset
