@@ -24,6 +24,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import warnings
+from collections.abc import Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass
 
@@ -210,7 +211,7 @@ def _make_roller(task: str, seed: int):
     from metaworld.policies import ENV_POLICY_MAP
 
     spec = get_task(task)
-    env, expert = make_env(spec, seed), ENV_POLICY_MAP[spec.env_id]()
+    env, expert = make_env(spec, seed), ENV_POLICY_MAP[spec.env_id]()  # type: ignore[abstract]
     return lambda plan: rollout_episode(env, expert, spec, plan, seed)
 
 
@@ -273,7 +274,7 @@ def generate_scripted(
         if workers == 1:
             stack.enter_context(warnings.catch_warnings())  # restores the caller's filters afterwards
             _ignore_expert_warnings()
-            rollouts = map(_make_roller(spec.name, seed), plans)
+            rollouts: Iterable[dict[str, np.ndarray]] = map(_make_roller(spec.name, seed), plans)
         else:
             # forkserver, not fork: MuJoCo/EGL state must not be inherited from the parent.
             context = multiprocessing.get_context("forkserver")

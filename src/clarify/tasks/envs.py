@@ -19,7 +19,7 @@ the reset's draw a function of ``s`` alone.
 from __future__ import annotations
 
 import os
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -37,7 +37,7 @@ Goals = Literal["fixed", "fresh"]
 class MetaworldEnv(gym.Env):
     """One Metaworld v3 task with explicit, seeded choice of the task variation."""
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
+    metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(
         self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: str = "corner", goals: Goals = "fixed"
@@ -117,7 +117,7 @@ class MetaworldEnv(gym.Env):
 class DMCEnv(gym.Env):
     """A DMControl suite task with flattened observations (keys in the suite's order)."""
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
+    metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, spec: TaskSpec, seed: int, render_size: int | None = None, camera: int = 0):
         from dm_control import suite
