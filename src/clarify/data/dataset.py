@@ -28,6 +28,8 @@ class TransitionView:
     observations: np.ndarray
     actions: np.ndarray
     next_observations: np.ndarray
+    """s' of each transition: the env's true next state wherever the file records it (also at an
+    episode's last step); the shifted fallback only for files without ``next_observations``."""
     timeouts: np.ndarray
     terminals: np.ndarray
     episode_starts: np.ndarray
