@@ -30,6 +30,7 @@ def test_info_cli_json(tmp_path, tiny_dataset, capsys):
     assert info["obs_dim"] == 39 and info["act_dim"] == 4
     assert info["r_avg"] == pytest.approx(float(tiny_dataset.rewards.mean()), rel=1e-6)
     assert info["episode_success_rate"] == pytest.approx(0.25)
+    assert info["has_true_next_observations"] is False and info["has_physics_state"] is False
     returns = tiny_dataset.episode_returns()
     assert info["episode_return"]["max"] == pytest.approx(returns.max(), rel=1e-5)
 

@@ -150,6 +150,7 @@ class OfflineDataset:
             },
             "episode_success_rate": None if success is None else float(success.mean()),
             "has_physics_state": self.qpos is not None,
+            "has_true_next_observations": self.next_observations_recorded,
         }
 
 
