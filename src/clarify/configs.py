@@ -109,6 +109,9 @@ class RewardConfig:
         _require(math.isfinite(self.lr) and self.lr > 0, f"reward.lr must be > 0, got {self.lr}")
 
 
+NormForm = Literal["squared", "max", "sphere"]
+
+
 @dataclass
 class EncoderConfig:
     """CLARIFY's trajectory encoder and its training; defaults are the paper's Table 10 (CLARIFY row) unless noted."""
@@ -159,6 +162,12 @@ class EncoderConfig:
     """Added to the dataset state std before dividing (as in the reference IQL)."""
     bf16: Literal["off", "on", "auto"] = "off"
     """CPU bf16 autocast for matmuls: off, on, or auto (on CPUs with AMX-BF16 or AVX512-BF16); ignored on CUDA."""
+    norm_form: NormForm = "squared"
+    """L_norm: squared (mean (||z||-1)^2), max (the paper's literal mean max(||z||, 1)), sphere (z/||z||, no loss)."""
+    tokens: Literal["state_action", "states"] = "state_action"
+    """Encoder tokens: (s, a) pairs, or states only (HIM's BDT; z then cannot copy the actions it must decode)."""
+    lr_warmup_steps: int = 0
+    """Linear learning-rate warm-up over this many encoder steps (the authors' code: 10,000); 0 = none."""
 
     @property
     def ffn_dim(self) -> int:
@@ -175,6 +184,11 @@ class EncoderConfig:
         _require(self.n_init_steps >= 0 and self.n_emb_steps >= 0, "encoder.n_init_steps and n_emb_steps must be >= 0")
         _require(self.activation in ("relu", "gelu"), f"encoder.activation must be relu or gelu, got {self.activation!r}")
         _require(self.bf16 in ("off", "on", "auto"), f"encoder.bf16 must be off, on or auto, got {self.bf16!r}")
+        _require(self.norm_form in typing.get_args(NormForm),
+                 f"encoder.norm_form must be one of {', '.join(typing.get_args(NormForm))}, got {self.norm_form!r}")
+        _require(self.tokens in ("state_action", "states"),
+                 f"encoder.tokens must be state_action or states, got {self.tokens!r}")
+        _require(self.lr_warmup_steps >= 0, f"encoder.lr_warmup_steps must be >= 0, got {self.lr_warmup_steps}")
 
 
 SelectorName = Literal["", "uniform", "disagreement", "rejection", "density"]
@@ -190,9 +204,17 @@ class SelectionConfig:
     """Candidate pool size as a multiple of the query batch M (pool = M x this)."""
     n_bins: int = 32
     """n_bin: histogram bins over embedding distance for CLARIFY's rejection sampling (Section 4.3)."""
+    after_accept: Literal["disagreement", "random"] = "disagreement"
+    """CLARIFY: the M kept from the accepted candidates: largest ensemble disagreement (paper), or a random M."""
+    density_range: Literal["robust", "max"] = "robust"
+    """Histogram span: robust = [0, min(max, mean + 3 std)] with the tail in the last bin; max = [0, max distance]."""
 
     def __post_init__(self) -> None:
         _positive("selection", candidates_per_query=self.candidates_per_query, n_bins=self.n_bins)
+        _require(self.after_accept in ("disagreement", "random"),
+                 f"selection.after_accept must be disagreement or random, got {self.after_accept!r}")
+        _require(self.density_range in ("robust", "max"),
+                 f"selection.density_range must be robust or max, got {self.density_range!r}")
         _require(self.selector in typing.get_args(SelectorName),
                  f"selection.selector must be one of {', '.join(s for s in typing.get_args(SelectorName) if s)}, "
                  f"got {self.selector!r}")

@@ -9,8 +9,9 @@ whole segment.
 
 Architecture, both halves pre-LayerNorm transformers of width ``hidden_dim``:
 
-- encoder token t: ``Linear([s_t, a_t]) + time_embedding(timestep_t)``; bidirectional blocks;
-  final LayerNorm; mean over the segment's tokens; ``Linear -> z`` (``embedding_dim``).
+- encoder token t: ``Linear([s_t, a_t]) + time_embedding(timestep_t)`` (``tokens="states"``:
+  ``Linear(s_t)``, as in HIM's BDT); bidirectional blocks; final LayerNorm; mean over the
+  segment's tokens; ``Linear -> z`` (``embedding_dim``; ``norm_form="sphere"``: then z / ||z||).
 - decoder tokens: ``[Linear(z), Linear(s_0) + time(t_0), ..., Linear(s_{H-1}) + time(t_{H-1})]``;
   causal blocks; the action a_t is read from the output at s_t's position (it sees z and s_0..s_t);
   ``LayerNorm -> Linear -> tanh``.
@@ -31,7 +32,6 @@ import torch
 from torch import nn
 
 from clarify.configs import EncoderConfig
-from clarify.errors import ClarifyError
 from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-exported for tests)
     _ACTIVATIONS,
     TransformerBlock,
@@ -41,12 +41,14 @@ from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-expo
 
 
 class TrajectoryEncoder(nn.Module):
-    """BERT-like f_phi: a segment's (state, action, timestep) tokens -> one embedding z."""
+    """BERT-like f_phi: a segment's (state[, action], timestep) tokens -> one embedding z."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: EncoderConfig):
         super().__init__()
         self.p = config.dropout
-        self.token = nn.Linear(obs_dim + act_dim, config.hidden_dim)
+        self.use_actions = config.tokens == "state_action"
+        self.on_sphere = config.norm_form == "sphere"
+        self.token = nn.Linear(obs_dim + (act_dim if self.use_actions else 0), config.hidden_dim)
         self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
         self.blocks = nn.ModuleList(
             TransformerBlock(
@@ -64,12 +66,20 @@ class TrajectoryEncoder(nn.Module):
         timesteps: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """``states (n, H, obs)``, ``actions (n, H, act)``, ``timesteps (n, H)`` int64 -> ``z (n, emb)``."""
-        x = self.token(torch.cat([states, actions], dim=-1)) + self.time(timesteps)
+        """``states (n, H, obs)``, ``actions (n, H, act)``, ``timesteps (n, H)`` int64 -> ``z (n, emb)``.
+
+        With ``tokens="states"`` the actions are ignored; with ``norm_form="sphere"`` z is projected
+        onto the unit sphere (the norm constraint of Section 4.3 held exactly)."""
+        tokens = torch.cat([states, actions], dim=-1) if self.use_actions else states
+        x = self.token(tokens) + self.time(timesteps)
         x = dropout(x, self.p, self.training, generator)
         for block in self.blocks:
             x = block(x, generator)
-        return self.to_z(self.ln_final(x).mean(dim=1))
+        z = self.to_z(self.ln_final(x).mean(dim=1))
+        if self.on_sphere:
+            z = z.float()
+            z = z / torch.linalg.vector_norm(z, dim=-1, keepdim=True).clamp_min(1e-6)
+        return z
 
 
 class ActionDecoder(nn.Module):

@@ -73,26 +73,29 @@ def ordered_pairs(n: int, device: torch.device | str = "cpu") -> tuple[torch.Ten
 
 
 def norm_loss(z: torch.Tensor, form: str = "squared") -> torch.Tensor:
-    """L_norm: keep ``||z||`` near 1. ``form="squared"`` (default): ``mean (||z|| - 1)^2``;
-    ``form="max"``: the paper's literal ``mean max(||z||, 1)``.
+    """L_norm: keep ``||z||`` near 1 (Section 4.3). ``form``:
 
-    Why the squared form (the reference code's choice) is the default: L_amb's clear term and L_quad
-    are both homogeneous of degree 1 in the embedding scale (L(c z) = c L(z)), and so is the max
-    form for ||z|| > 1. Once the contrastive terms are more negative than lambda_norm * E||z||
-    (they are, as soon as the embedding is ordered), scaling z up lowers the total loss without
-    bound; the max form also exerts no force inside the unit ball, so it cannot stop the collapse
-    to the origin that Section 4.3 warns about. The squared penalty grows quadratically and pulls
-    from both sides, so the total loss is bounded below and ||z|| stays near 1 (see
-    ``quad_example.py``, which runs both forms).
+    - ``"squared"``: ``mean (||z|| - 1)^2`` (the reference code's form);
+    - ``"max"``: the paper's literal ``mean max(||z||, 1)``;
+    - ``"sphere"``: 0 -- the encoder projects z onto the unit sphere, so there is nothing to penalise.
+
+    Why the literal max form cannot hold ||z|| near 1: L_amb's clear term and L_quad are both
+    homogeneous of degree 1 in the embedding scale (L(c z) = c L(z)), and so is the max form for
+    ||z|| > 1. Once the contrastive terms are more negative than lambda_norm * E||z|| (as soon as
+    the embedding is ordered), scaling z up lowers the total loss without bound; the max form also
+    exerts no force inside the unit ball, so it cannot stop the collapse to the origin that
+    Section 4.3 warns about. The squared penalty is bounded below, but balances the contrastive
+    terms at ||z|| ~ 1 + (their magnitude) / (2 lambda_norm), i.e. far from 1 at lambda_norm = 0.1
+    (docs/clarity.md measures it); the sphere holds ||z|| = 1 exactly.
     """
     norms = torch.linalg.vector_norm(z, dim=-1)
-    if norms.numel() == 0:
-        return norms.sum()
+    if norms.numel() == 0 or form == "sphere":
+        return norms.sum() * 0.0
     if form == "squared":
         return (norms - 1.0).square().mean()
     if form == "max":
         return norms.clamp_min(1.0).mean()
-    raise ValueError(f"norm_loss: form must be 'squared' or 'max', got {form!r}")
+    raise ValueError(f"norm_loss: form must be 'squared', 'max' or 'sphere', got {form!r}")
 
 
 def total_loss(

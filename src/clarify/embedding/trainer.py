@@ -7,11 +7,16 @@ One step of ``EncoderTrainer.train``:
 2. embed all of these segments in ONE encoder pass (packed batch);
 3. L_recon: decode the random segments' actions from their embeddings and states;
    L_norm: over every embedding of the step;
-   L_amb: the batch's clear pairs (p in {0, 1}) against its ambiguous ones (no_cop; B-Pref's
-   "equal" answers, label 3, count as ambiguous: the teacher found the two alike);
-   L_quad: every ordered pair (i, j), i != j, of the batch's clear queries, each oriented as
-   (preferred, other) -- the whole O(n^2) set of Eq. loss_quad inside the batch;
-4. Eq. total_loss, backward, global grad-norm clip, AdamW.
+   L_amb: the batch's clearly distinguished pairs (p in {0, 1}) against the rest: no_cop, and
+   B-Pref's "equal" answers (label 3), which the paper's definition leaves out of "clearly
+   distinguished" (p in {0, 1}) and which say the two segments perform alike -- exactly the pairs
+   Section 4.1 wants close. (For the clarity counts and the selector's rho an "equal" is an
+   answer, not a skip.)
+   L_quad: every ordered pair (i, j) of the batch's clear queries that are two DIFFERENT queries
+   (queries are drawn with replacement, so positions i != j can hold the same query; such a pair
+   would collapse Eq. loss_quad to an extra L_amb push), each oriented as (preferred, other);
+4. Eq. total_loss, backward, global grad-norm clip, AdamW (linear lr warm-up over
+   ``lr_warmup_steps`` steps, counted over the trainer's whole life, as in the authors' code).
 
 States are normalised with the dataset's mean and std (+ eps) for training and for ``embed``
 alike, and every segment carries its true in-episode timesteps (NOTES.md, "Embeddings for
@@ -40,33 +45,17 @@ from clarify.embedding.losses import (
 )
 from clarify.errors import ClarifyError
 from clarify.feedback.buffer import PreferenceBuffer
-from clarify.feedback.queries import FIRST, NO_COP, SECOND
+from clarify.feedback.labels import Label
+from clarify.nets.precision import cpu_bf16_support
 
-_EQUAL = 3
-"""B-Pref's "equally preferable" label (``clarify.feedback.teacher.EQUAL``): ambiguous for L_amb."""
-
-LOSS_NAMES = ("loss", "recon", "amb", "quad", "norm")
+LOSS_NAMES = ("loss", "recon", "amb", "quad", "norm", "z_norm")
+"""What ``train`` returns (means over its steps); ``z_norm`` is the mean ||z|| of the random dataset segments."""
 
 
-def cpu_bf16_support() -> str | None:
-    """The CPU's native bf16 matmul instructions: "amx_bf16", "avx512_bf16", or None.
-
-    With either, oneDNN runs bf16 matmuls well above fp32 speed (measured on an AMD EPYC with
-    avx512_bf16: a fast-profile step 1.6-1.8x, a paper-size step 2.0-2.4x faster, with loss curves
-    matching fp32 to within 0.03 while seeds differ by 0.5; see benchmarks/encoder_throughput.py).
-    """
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split())
-                    for name in ("amx_bf16", "avx512_bf16"):
-                        if name in flags:
-                            return name
-                    return None
-    except OSError:
-        pass
-    return None
+def query_identity(start0: np.ndarray, start1: np.ndarray) -> np.ndarray:
+    """One integer per query, equal for queries over the same two segments (in either order)."""
+    pairs = np.sort(np.stack([np.asarray(start0, np.int64), np.asarray(start1, np.int64)], axis=1), axis=1)
+    return np.unique(pairs, axis=0, return_inverse=True)[1].reshape(-1)
 
 
 class EncoderTrainer:
@@ -143,7 +132,7 @@ class EncoderTrainer:
         """
         config = self.config
         labels_all = np.asarray(buffer.label)
-        known = np.isin(labels_all, (FIRST, SECOND, NO_COP, _EQUAL))
+        known = np.isin(labels_all, [int(v) for v in Label])
         if not known.all():
             raise ClarifyError(f"encoder: preference buffer has unknown labels {sorted(set(labels_all[~known]))}")
         valid = np.isin(buffer.start0, self.segments.starts) & np.isin(buffer.start1, self.segments.starts)
@@ -156,6 +145,7 @@ class EncoderTrainer:
         start0 = torch.as_tensor(np.asarray(buffer.start0, np.int64), device=self.device)
         start1 = torch.as_tensor(np.asarray(buffer.start1, np.int64), device=self.device)
         labels = torch.as_tensor(labels_all.astype(np.int64), device=self.device)
+        identities = torch.as_tensor(query_identity(buffer.start0, buffer.start1), device=self.device)
         n_labelled = len(labels_all)
 
         self.model.train()
@@ -171,11 +161,12 @@ class EncoderTrainer:
             if n_labelled:
                 picked = torch.as_tensor(self.np_rng.integers(n_labelled, size=config.batch_size), device=self.device)
                 starts = torch.cat([recon_starts, start0[picked], start1[picked]])
-                batch_labels = labels[picked]
+                batch_labels, batch_ids = labels[picked], identities[picked]
             else:
                 starts = recon_starts
-                batch_labels = labels[:0]
-            losses = self._losses(starts, batch_labels)
+                batch_labels, batch_ids = labels[:0], identities[:0]
+            self._set_lr()
+            losses = self._losses(starts, batch_labels, batch_ids)
             loss = losses[0]
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -186,8 +177,16 @@ class EncoderTrainer:
         means = (sums / max(steps, 1)).tolist()
         return {**dict(zip(LOSS_NAMES, means)), "steps": steps}
 
-    def _losses(self, starts: torch.Tensor, batch_labels: torch.Tensor) -> list[torch.Tensor]:
-        """[total, recon, amb, quad, norm] for one packed batch: recon segments, then seg0s, then seg1s."""
+    def _set_lr(self) -> None:
+        warmup = self.config.lr_warmup_steps
+        scale = min((self.steps_done + 1) / warmup, 1.0) if warmup > 0 else 1.0
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.lr * scale
+
+    def _losses(self, starts: torch.Tensor, batch_labels: torch.Tensor, batch_ids: torch.Tensor) -> list[torch.Tensor]:
+        """[total, recon, amb, quad, norm, z_norm] for one packed batch: recon segments, then seg0s, then seg1s.
+
+        ``batch_ids``: each labelled query's identity (``query_identity``), to keep L_quad off self-pairs."""
         config = self.config
         n_recon = config.recon_batch_size
         states, actions, timesteps = self._gather(starts)
@@ -196,17 +195,21 @@ class EncoderTrainer:
             predicted = self.model.decode(z[:n_recon], states[:n_recon], timesteps[:n_recon], self.dropout_generator)
         z = z.float()
         recon = recon_loss(predicted.float(), actions[:n_recon])
-        norm = norm_loss(z)
+        norm = norm_loss(z, config.norm_form)
+        z_norm = torch.linalg.vector_norm(z[:n_recon].detach(), dim=-1).mean()
 
         z0, z1 = z[n_recon:].chunk(2) if len(batch_labels) else (z[:0], z[:0])
-        is_clear = (batch_labels == FIRST) | (batch_labels == SECOND)
+        is_clear = (batch_labels == Label.FIRST) | (batch_labels == Label.SECOND)
         amb = ambiguity_loss(z0, z1, is_clear)
 
         # Orient clear queries as (preferred, other); label SECOND means z1 is preferred.
-        second_preferred = (batch_labels == SECOND)[:, None]
+        second_preferred = (batch_labels == Label.SECOND)[:, None]
         z_plus = torch.where(second_preferred, z1, z0)[is_clear]
         z_minus = torch.where(second_preferred, z0, z1)[is_clear]
+        clear_ids = batch_ids[is_clear]
         i, j = ordered_pairs(len(z_plus), self.device)
+        distinct = clear_ids[i] != clear_ids[j]
+        i, j = i[distinct], j[distinct]
         quad = quadrilateral_loss(z_plus[i], z_minus[i], z_plus[j], z_minus[j])
 
         total = total_loss(
@@ -220,7 +223,7 @@ class EncoderTrainer:
             use_amb_loss=config.use_amb_loss,
             use_quad_loss=config.use_quad_loss,
         )
-        return [total, recon, amb, quad, norm]
+        return [total, recon, amb, quad, norm, z_norm]
 
     # ------------------------------------------------------------------------------------------
 

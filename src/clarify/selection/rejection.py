@@ -4,6 +4,11 @@ From the labelled buffer we estimate, per distance bin, the share of clear answe
 (and rho_amb = 1 - rho_clr). rho_1 ∝ max(0, rho_clr - rho_amb), rho_2 ∝ rho_clr / rho_amb and
 rho = (rho_1 + rho_2) / 2. A fresh candidate at distance d is accepted with probability
 rho(d) / max rho, so accepted distances follow q = p · rho (p: the pool's own distance density).
+"Clear" here means answered: an "equal" answer (label 3) is an answer, only no_cop is a skip.
+
+The histogram spans [0, top]; with ``density_range="robust"`` top = min(max, mean + 3 std) of the
+distances involved (the authors' code drops distances beyond 3 std; we keep them in the last bin),
+so one far-away pair cannot squeeze every other distance into the first few bins.
 """
 
 from __future__ import annotations
@@ -12,8 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clarify.feedback.queries import NO_COP, sample_queries
 from clarify.configs import SelectionConfig
+from clarify.feedback.labels import is_answered
+from clarify.feedback.queries import sample_queries
 from clarify.selection.base import top_by_disagreement
 from clarify.selection.types import SelectionContext, SelectionResult
 
@@ -87,6 +93,19 @@ def estimate_clarity_density(
     return ClarityDensity(edges, clear_counts, no_cop_counts, share, 0.5 * (rho_1 + rho_2), "paper")
 
 
+def histogram_top(distances: np.ndarray, form: str = "robust") -> float:
+    """The upper edge of the distance histogram: the largest distance, or (robust) min(max, mean + 3 std)."""
+    distances = np.asarray(distances, np.float64)
+    if len(distances) == 0:
+        return 0.0
+    top = float(distances.max())
+    if form == "robust":
+        top = min(top, float(distances.mean() + 3.0 * distances.std()))
+    elif form != "max":
+        raise ValueError(f"histogram_top: form must be 'robust' or 'max', got {form!r}")
+    return top
+
+
 def embedding_distances(context: SelectionContext, queries: np.ndarray) -> np.ndarray:
     """L2 distance between the embeddings of each query's two segments."""
     if context.embed is None:
@@ -96,7 +115,8 @@ def embedding_distances(context: SelectionContext, queries: np.ndarray) -> np.nd
 
 
 class RejectionSelector:
-    """CLARIFY: rejection-sample a fresh pool by rho(d), then keep the M with the largest disagreement."""
+    """CLARIFY: rejection-sample a fresh pool by rho(d), then keep the M with the largest disagreement
+    (``after_accept="random"``: a uniform M of the accepted)."""
 
     name = "rejection"
     needs_disagreement = True
@@ -109,13 +129,19 @@ class RejectionSelector:
         pool, distances, density = self._pool_and_density(context, rng, m)
         accepted = rng.random(len(pool)) < density.acceptance(distances)
 
-        chosen = np.flatnonzero(accepted)[top_by_disagreement(context, pool[accepted], m)]
+        chosen = np.flatnonzero(accepted)[self._keep(context, rng, pool[accepted], m)]
         topped_up = max(0, m - len(chosen))
         if topped_up:
             rejected = np.flatnonzero(~accepted)
-            chosen = np.concatenate([chosen, rejected[top_by_disagreement(context, pool[rejected], topped_up)]])
+            chosen = np.concatenate([chosen, rejected[self._keep(context, rng, pool[rejected], topped_up)]])
         metrics = {"accepted_share": float(accepted.mean()), "topped_up": int(topped_up)}
         return SelectionResult(pool[chosen], metrics | _pool_metrics(pool, distances, chosen, density))
+
+    def _keep(self, context: SelectionContext, rng: np.random.Generator, candidates: np.ndarray, m: int) -> np.ndarray:
+        """Indices of the ``m`` candidates to ask: largest disagreement (paper) or a uniform draw."""
+        if self.config.after_accept == "random":
+            return rng.permutation(len(candidates))[:m]
+        return top_by_disagreement(context, candidates, m)
 
     def _pool_and_density(
         self, context: SelectionContext, rng: np.random.Generator, m: int
@@ -124,8 +150,8 @@ class RejectionSelector:
         pool = sample_queries(context.segments, rng, m * self.config.candidates_per_query)
         distances = embedding_distances(context, pool)
         labelled = embedding_distances(context, context.buffer.queries)
-        is_clear = context.buffer.label != NO_COP
-        top = max(float(distances.max(initial=0.0)), float(labelled.max(initial=0.0)))
+        is_clear = is_answered(context.buffer.label)
+        top = histogram_top(np.concatenate([distances, labelled]), self.config.density_range)
         return pool, distances, estimate_clarity_density(labelled, is_clear, top, self.config.n_bins)
 
 

@@ -1,0 +1,141 @@
+"""The label phase of one run (Algorithm 1's reward learning, no IQL), with CLARIFY's embedding
+diagnostics (``clarify.embedding.diagnostics``) after every round: the measurement behind docs/clarity.md.
+
+    OMP_NUM_THREADS=1 python benchmarks/clarity_probe.py --task hammer --method clarify --seed 0 \\
+        --dataset /work/data/hammer-300.h5 --out /work/runs/clarity/hammer-clarify-s0 \\
+        --profile fast --feedback 500 --skip-rate 0.5 --set encoder.norm_form=sphere
+
+The run directory is the pipeline's own (config.json, metrics.jsonl, labels.npz, checkpoints/), plus
+``embedding`` records in metrics.jsonl and a ``probe_summary.json``. The clarity ratio depends only on
+the label rounds, so this is the whole measurement for it. Diagnostics read true returns (evaluation
+only): they are computed on held-out random pairs drawn from their own seeded stream and never reach
+a learner or a selector.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+
+from clarify.configs import resolve
+from clarify.embedding.diagnostics import embedding_diagnostics
+from clarify.feedback.queries import sample_queries
+from clarify.pipeline import Run
+from clarify.runs import write_json
+from clarify.selection.rejection import estimate_clarity_density, histogram_top
+
+
+def parse_value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def nested(assignments: list[str]) -> dict:
+    out: dict = {}
+    for item in assignments:
+        key, _, value = item.partition("=")
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = parse_value(value)
+    return out
+
+
+class ProbedRun(Run):
+    """A pipeline Run that measures its embedding after every closed round."""
+
+    def __init__(self, *args, heldout_pairs: int = 2000, **kwargs):
+        super().__init__(*args, **kwargs)
+        rng = np.random.default_rng([self.config.seed, 7])  # its own stream: the run's streams are untouched
+        self.probe_pairs = sample_queries(self.segments, rng, heldout_pairs)
+        self.probe_segments = self.segments.sample(rng, 1000)
+        teacher = self.scripted_teacher
+        returns = teacher.segment_returns(self.probe_pairs.ravel()).reshape(-1, 2)
+        self.probe_gaps = np.abs(returns[:, 0] - returns[:, 1])
+        self.probe_segment_returns = teacher.segment_returns(self.probe_segments)
+
+    def _close_round(self) -> None:
+        selection = self.parts.feedback.round_metrics().get("selection", {}) if self.parts.feedback else {}
+        super()._close_round()
+        encoder = self.parts.encoder
+        if encoder is None:
+            return
+        z = encoder.embed(self.probe_pairs.ravel()).reshape(len(self.probe_pairs), 2, -1)
+        distances = np.linalg.norm(z[:, 0] - z[:, 1], axis=-1)
+        # The density the NEXT selection will use: the labels under the embedding just trained.
+        labelled = encoder.embed(self.buffer.queries.ravel()).reshape(len(self.buffer), 2, -1)
+        labelled_d = np.linalg.norm(labelled[:, 0] - labelled[:, 1], axis=-1)
+        top = histogram_top(np.concatenate([distances, labelled_d]), self.config.selection.density_range)
+        density = estimate_clarity_density(labelled_d, self.buffer.label != 2, top, self.config.selection.n_bins)
+        diag = embedding_diagnostics(distances, self.probe_gaps, self.scripted_teacher.skip_threshold, density,
+                                     norms=np.linalg.norm(z.reshape(-1, z.shape[-1]), axis=-1))
+        # Issue 9.8: does the embedding's first principal component order segments by return?
+        zs = encoder.embed(self.probe_segments)
+        centred = zs - zs.mean(axis=0)
+        pc1 = centred @ np.linalg.svd(centred, full_matrices=False)[2][0]
+        diag["pc1_return_spearman"] = float(abs(spearmanr(pc1, self.probe_segment_returns).statistic))
+        diag["labelled_clear_mean_distance"] = float(labelled_d[self.buffer.label != 2].mean())
+        diag["labelled_nocop_mean_distance"] = (
+            float(labelled_d[self.buffer.label == 2].mean()) if (self.buffer.label == 2).any() else None
+        )
+        diag["selection_accepted_share"] = selection.get("accepted_share")
+        self.dir.log("embedding", round=self.closed_rounds - 1, **diag)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--method", default="clarify")
+    parser.add_argument("--dataset", required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--profile", default="fast")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--feedback", type=int, default=500)
+    parser.add_argument("--skip-rate", type=float, default=0.5)
+    parser.add_argument("--set", action="append", default=[], help="dotted override, e.g. encoder.norm_form=sphere")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    overrides = nested(args.set) | {"task": args.task, "method": args.method, "seed": args.seed,
+                                    "feedback": args.feedback}
+    overrides.setdefault("teacher", {})["skip_rate"] = args.skip_rate
+    config = resolve(args.profile, overrides)
+    start = time.time()
+    run = ProbedRun(config, args.dataset, args.out, progress=False, profile=args.profile)
+    with run.dir.lock():
+        run.open()
+        try:
+            quality = run.learn_reward()
+        finally:
+            run._writer.close()
+    records = [json.loads(line) for line in open(Path(args.out) / "metrics.jsonl")]
+    embedding = [r for r in records if r.get("event") == "embedding"]
+    rounds = [r for r in records if r.get("event") == "round"]
+    summary = {
+        "task": args.task, "method": args.method, "seed": args.seed, "profile": args.profile,
+        "overrides": args.set, "labels": run.buffer.counts(), "reward": quality,
+        "embedding_spearman": [e["spearman"] for e in embedding],
+        "embedding_clear_auc": [e["clear_auc"] for e in embedding],
+        "embedding_mean_norm": [e.get("mean_norm") for e in embedding],
+        "embedding_pc1_return_spearman": [e["pc1_return_spearman"] for e in embedding],
+        "accepted_share": [r.get("selection", {}).get("accepted_share") for r in rounds],
+        "batch_clarity": [r["batch_clarity_ratio"] for r in rounds],
+        "wall_time_s": round(time.time() - start, 1),
+    }
+    write_json(Path(args.out) / "probe_summary.json", summary)
+    print(json.dumps({k: summary[k] for k in ("task", "method", "seed", "overrides", "labels", "wall_time_s")}))
+
+
+if __name__ == "__main__":
+    main()
