@@ -42,7 +42,7 @@ class TeacherConfig:
     """Scripted teacher (Section 5.1) plus the B-Pref noise family; every noise model is off by default."""
 
     skip_rate: Annotated[float, tyro.conf.arg(aliases=("--skip-rate",))] = 0.5
-    """epsilon: answer no_cop when |R0 - R1| < epsilon * H * r_avg (the CLARIFY paper's gap rule, Section 5.1)."""
+    """epsilon: answer no_cop when the skip_rule's test against epsilon * H * r_avg holds (default gap rule: |R0 - R1| < epsilon * H * r_avg, Section 5.1)."""
     skip_rule: Literal["gap", "bpref"] = "gap"
     """Which queries skip_rate skips (no_cop): gap = the CLARIFY paper's |R0 - R1| < epsilon*H*r_avg; bpref = B-Pref's skip, max(R0, R1) <= epsilon*H*r_avg (neither segment shows progress; B-Pref drops those)."""
     rationality: float | None = None
