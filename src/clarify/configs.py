@@ -42,9 +42,10 @@ class TeacherConfig:
     """Scripted teacher (Section 5.1) plus the B-Pref noise family; every noise model is off by default."""
 
     skip_rate: Annotated[float, tyro.conf.arg(aliases=("--skip-rate",))] = 0.5
-    """epsilon: answer no_cop when the skip_rule's test against epsilon * H * r_avg holds (default gap rule: |R0 - R1| < epsilon * H * r_avg, Section 5.1)."""
+    """epsilon: no_cop when skip_rule's test against epsilon*H*r_avg holds (gap: |R0 - R1| below it, Section 5.1)."""
     skip_rule: Literal["gap", "bpref"] = "gap"
-    """Which queries skip_rate skips (no_cop): gap = the CLARIFY paper's |R0 - R1| < epsilon*H*r_avg; bpref = B-Pref's skip, max(R0, R1) <= epsilon*H*r_avg (neither segment shows progress; B-Pref drops those)."""
+    """gap: the CLARIFY paper's skip, |R0 - R1| < epsilon*H*r_avg; bpref: B-Pref's skip, max(R0, R1) <= epsilon*H*r_avg
+    (neither segment shows progress; B-Pref drops those queries, here they are no_cop)."""
     rationality: float | None = None
     """Boltzmann beta: P(second) = sigmoid(beta * (R1 - R0)); None = always the better segment."""
     myopic_discount: float = 1.0
@@ -52,7 +53,8 @@ class TeacherConfig:
     mistake_prob: float = 0.0
     """Probability of flipping a clear answer."""
     equal_threshold: float = 0.0
-    """Answer "equal" (label 3) when |R0 - R1| < equal_threshold * H * r_avg and the query was not skipped; with skip_rule gap, equal_threshold <= skip_rate never gives an equal answer (those queries are skipped first)."""
+    """Answer "equal" (label 3) when |R0 - R1| < equal_threshold * H * r_avg and the query was not skipped;
+    with skip_rule gap, equal_threshold <= skip_rate never gives an equal answer (those are skipped first)."""
 
     def __post_init__(self) -> None:
         _require(math.isfinite(self.skip_rate) and self.skip_rate >= 0, f"teacher.skip_rate must be a finite number >= 0, got {self.skip_rate}")
@@ -66,7 +68,9 @@ class TeacherConfig:
             math.isfinite(self.equal_threshold) and self.equal_threshold >= 0,
             f"teacher.equal_threshold must be >= 0, got {self.equal_threshold}",
         )
-        _require(self.skip_rule in ("gap", "bpref"), f"teacher.skip_rule must be 'gap' or 'bpref', got {self.skip_rule!r}")
+        _require(
+            self.skip_rule in ("gap", "bpref"), f"teacher.skip_rule must be 'gap' or 'bpref', got {self.skip_rule!r}"
+        )
 
 
 @dataclass
