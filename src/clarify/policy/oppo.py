@@ -396,9 +396,9 @@ class OPPOLearner:
         z_star = torch.randn(config.embedding_dim, generator=init_generator) * config.z_star_init_std
         self.z_star = nn.Parameter(z_star.to(self.device))
 
-        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        fused = True if self.device.type in ("cpu", "cuda") else None
         self.encoder_optimizer, self.policy_optimizer, self.z_star_optimizer = (
-            torch.optim.AdamW(params, lr=lr, weight_decay=config.weight_decay, **fused)
+            torch.optim.AdamW(params, lr=lr, weight_decay=config.weight_decay, fused=fused)
             for params, lr in (
                 (self.encoder.parameters(), config.lr),
                 (self.policy.parameters(), config.lr),
@@ -483,7 +483,8 @@ class OPPOLearner:
         if has_pairs:
             with torch.no_grad(), self._autocast():
                 z_new = self.encoder(*self._gather(labelled, k), generator).float()
-            z_star_pref = triplet_loss(self.z_star, *z_new.chunk(2), config.margin)
+            z_plus, z_minus = z_new.chunk(2)
+            z_star_pref = triplet_loss(self.z_star, z_plus, z_minus, config.margin)
             self.z_star_optimizer.zero_grad(set_to_none=True)
             z_star_pref.backward()
             self.z_star_optimizer.step()

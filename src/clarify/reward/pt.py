@@ -233,9 +233,9 @@ class PTRewardModel:
             init_gpt_weights(module, init_generator)
         self.model.to(self.device)
         self.dropout_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
-        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        fused = True if self.device.type in ("cpu", "cuda") else None
         self.optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay, **fused
+            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=fused
         )
         self.use_bf16 = use_cpu_bf16(config.bf16, self.device)
 
