@@ -71,36 +71,34 @@ def _report(info: dict, path: Path, as_json: bool) -> int:
 
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
-    from clarify.data.io import save_dataset
     from clarify.feedback.stats import no_cop_share
     from clarify.tasks import get_task
 
     spec = get_task(args.task)
     out = Path(args.out)
-    if args.source == "sac":
-        raise ClarifyError(
-            "the SAC replay-buffer generator is not available yet; for DMControl tasks use "
-            "'clarify data import-lire' with LiRE's buffers"
-        )
     if args.episodes is not None and args.episodes < 1:
         raise ClarifyError(f"--episodes must be >= 1, got {args.episodes}")
-    from clarify.data.scripted import generate_scripted
+    if args.source == "sac":
+        from clarify.data.sac import generate_sac_file
 
-    dataset = generate_scripted(
-        spec.name, quality=args.quality, episodes=args.episodes, seed=args.seed, workers=args.workers,
-        progress=not args.json,
-    )
-    save_dataset(dataset, out)
+        dataset = generate_sac_file(spec.name, out, quality=args.quality, steps=args.steps, seed=args.seed,
+                                    device=args.device, progress=not args.json)
+    else:
+        from clarify.data.scripted import generate_scripted_file
+
+        dataset = generate_scripted_file(spec.name, out, quality=args.quality, episodes=args.episodes, seed=args.seed,
+                                         workers=args.workers, progress=not args.json)
     info = dataset.info() | {"no_cop_share": no_cop_share(dataset), "path": str(out)}
     return _report(info, out, args.json)
 
 
 def cmd_data_import_lire(args: argparse.Namespace) -> int:
-    from clarify.data.io import save_dataset
+    from clarify.data.io import check_writable, save_dataset
     from clarify.data.lire import import_lire
 
-    dataset = import_lire(args.directory, args.task, quality=args.quality)
     out = Path(args.out)
+    check_writable(out)
+    dataset = import_lire(args.directory, args.task, quality=args.quality)
     save_dataset(dataset, out)
     info = dataset.info() | {"path": str(out)}
     return _report(info, out, args.json)
@@ -117,22 +115,13 @@ def cmd_data_info(args: argparse.Namespace) -> int:
 
 
 def cmd_data_render(args: argparse.Namespace) -> int:
-    import imageio.v2 as imageio
-    import numpy as np
-
     from clarify.data.io import load_dataset
-    from clarify.data.render import render_segment
+    from clarify.data.render import write_render
 
     dataset = load_dataset(args.file)
-    frames = render_segment(dataset, args.start, args.length, size=args.size)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.suffix.lower() == ".png":
-        picks = frames[np.linspace(0, len(frames) - 1, min(args.tiles, len(frames))).astype(int)]
-        imageio.imwrite(out, np.concatenate(list(picks), axis=1))
-    else:
-        imageio.mimwrite(out, list(frames), fps=args.fps)
-    print(f"wrote {len(frames)} frames of segment [{args.start}, {args.start + args.length}) to {out}")
+    frames = write_render(dataset, args.start, args.length, out, size=args.size, tiles=args.tiles, fps=args.fps)
+    print(f"wrote {frames} frames of segment [{args.start}, {args.start + args.length}) to {out}")
     return 0
 
 
@@ -242,6 +231,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- sweep and report -------------------------------------------------------------------------
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from clarify.sweep import build_grid, run_sweep
+
+    grid = build_grid(tasks=args.tasks, methods=args.methods, seeds=args.seeds, skip_rates=args.skip_rates,
+                      feedback=args.feedback, profile=args.profile, sets=args.set, preset=args.preset,
+                      source=args.source, quality=args.quality, episodes=args.episodes, steps=args.steps,
+                      data_seed=args.data_seed)
+    if args.dry_run:
+        print("\n".join([*(f"note: {n}" for n in grid.notes), *(c.path for c in grid.cells)]))
+        print(f"{len(grid.cells)} cells; nothing written")
+        return 0
+    result = run_sweep(grid, args.out, backend=args.backend, workers=args.workers, ray_address=args.ray_address,
+                       ray_temp_dir=args.ray_temp_dir, cpus_per_cell=args.cpus_per_cell)
+    return 1 if result.failed else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from clarify.report import write_report
+
+    report = write_report(args.sweep_dir, out=args.out, paper=args.paper)
+    print(report.markdown)
+    for path in report.files:
+        print(f"wrote {path}")
+    return 0
+
+
 # -- parser ------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     from clarify.tasks import task_names
@@ -258,11 +274,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     data = sub.add_parser("data", help="generate, import and inspect offline datasets")
     dsub = data.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
-    p = dsub.add_parser("generate", help="roll out a noisy scripted expert into an offline dataset (HDF5)")
+    p = dsub.add_parser("generate", help="generate an offline dataset (HDF5): a noisy scripted expert, or SAC's replay buffer (LiRE's recipe)")
     p.add_argument("task", help=f"one of: {', '.join(task_names())}")
     p.add_argument("--source", choices=["scripted", "sac"], default="scripted", help="data source (default: scripted)")
     p.add_argument("--quality", type=float, default=None, help="LiRE-style quality q (default: the paper's for the task)")
-    p.add_argument("--episodes", type=int, default=None, help="draw N episodes with the same mix instead of the full size")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="scripted: draw N episodes with the same mix instead of the full size")
+    p.add_argument("--steps", type=int, default=None,
+                   help="sac: env steps per SAC seed instead of quality x 100,000 (e.g. 20000 for a small run)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="sac: device of the SAC updates")
     p.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
     p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
     p.add_argument("--out", required=True, help="output .h5 file")
@@ -312,6 +332,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-rate", type=float, default=0.5, help="teacher skip rate epsilon (default: 0.5)")
     p.add_argument("--workers", type=int, default=2, help="runs trained at the same time (default: 2)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("sweep", help="a grid of runs: tasks x methods x seeds x skip rates x settings, local or Ray")
+    p.add_argument("--tasks", help="comma-separated tasks")
+    p.add_argument("--methods", help="comma-separated methods")
+    p.add_argument("--seeds", help="comma-separated seeds, or a range such as 0-5")
+    p.add_argument("--skip-rates", help="comma-separated teacher skip rates epsilon")
+    p.add_argument("--feedback", help="comma-separated budgets N_total (default: the paper's per task)")
+    p.add_argument("--profile", help="profile(s) of every run, comma-separated (default: paper)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.NAME=V1[,V2...]",
+                   help="a setting for every run, or an axis with several values (repeatable)")
+    p.add_argument("--preset", choices=["table1", "table2", "table3", "ablations"],
+                   help="the paper's grid for that table; the options above replace its axes")
+    p.add_argument("--source", choices=["auto", "scripted", "sac"], help="dataset source (auto: scripted for "
+                   "Metaworld, sac for DMControl)")
+    p.add_argument("--quality", type=float, help="dataset quality (default: the paper's per task)")
+    p.add_argument("--episodes", type=int, help="episodes per scripted dataset (default: the quality's full size)")
+    p.add_argument("--steps", type=int, help="transitions per SAC run for SAC datasets (default: quality x 100,000)")
+    p.add_argument("--data-seed", type=int, help="seed of the datasets (default: 0; one dataset per task)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local", help="where cells run (default: local)")
+    p.add_argument("--workers", type=int, help="cells at the same time (default: one per core)")
+    p.add_argument("--ray-address", help="join this Ray cluster (default: start a local one)")
+    p.add_argument("--ray-temp-dir", help="temp dir of a local Ray instance")
+    p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs a Ray cell asks for (default: 1)")
+    p.add_argument("--dry-run", action="store_true", help="list the cells and exit; nothing is written")
+    p.add_argument("--out", required=True, help="sweep directory (re-run the same command to resume)")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("report", help="the paper's tables (Markdown, CSV) and figures from a sweep or run directories")
+    p.add_argument("sweep_dir", help="a sweep directory or any folder holding run directories")
+    p.add_argument("--paper", action="store_true", help="show the paper's numbers beside each cell")
+    p.add_argument("--out", help="output folder (default: SWEEP_DIR/report)")
+    p.set_defaults(func=cmd_report)
     return parser
 
 
