@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
+import math
+import os
+import warnings
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from clarify.errors import ClarifyError
-from clarify.runs import RunDir, atomic_write, load_torch, os_error
+from clarify.runs import RunDir, atomic_write, load_torch, os_error, read_json
 
 
 def format_summary(summary: dict, root: Path | str) -> str:
@@ -24,7 +33,8 @@ def format_summary(summary: dict, root: Path | str) -> str:
             f"skip rate {summary['skip_rate']}",
             f"labels     {labels['total']} ({labels['clear']} clear, {labels['no_cop']} no_cop; "
             f"clarity ratio {num(labels['clarity_ratio'])})",
-            f"reward     pair accuracy {num(reward['pair_accuracy'])}   return Spearman {num(reward['return_spearman'])}",
+            f"reward     pair accuracy {num(reward['pair_accuracy'])}   "
+            f"return Spearman {num(reward['return_spearman'])}",
             f"policy     {policy['metric']} (mean of last 5 evaluations) {num(policy['last5_mean'], '{:.1f}')}{unit}",
             f"time       {summary['wall_time_s']:.0f} s",
             f"figures    {Path(root) / 'figures'}",
@@ -118,10 +128,10 @@ def plot_embedding(run: RunDir, plt=None, n_segments: int = 1000) -> Path:
     """t-SNE of segment embeddings coloured by normalised true return (the paper's Figure 4)."""
     from sklearn.manifold import TSNE
 
+    from clarify.configs import from_dict
     from clarify.data.io import load_dataset
     from clarify.data.segments import SegmentIndex
     from clarify.embedding.trainer import EncoderTrainer
-    from clarify.configs import from_dict
 
     plt = plt or _plt()
     stored = run.read_config()
@@ -219,3 +229,650 @@ def plot_comparison(summaries: list[dict], path: Path, title: str = "") -> Path:
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, Path(path), plt)
+
+
+# -- the paper's tables from a sweep or any tree of run directories -------------------------------
+#
+# Every run directory found (by its config.json / summary.json, or a sweep cell's error.json) becomes
+# a RunRecord; the cells a sweep asked for but that have no directory yet are records too, "missing".
+# A table cell pools the records of one (task, method variant, skip rate, budget) over seeds: its
+# value is the mean ± std (population, over seeds) of each finished run's summary value, and it says
+# how many of the asked seeds it holds. Missing, failed and unfinished cells are shown as such,
+# never as zero.
+
+TABLE1_ORDER = ("iql-gt", "mr", "oprl", "pt", "oppo", "lire", "clarify")
+AXIS_KEYS = ("task", "method", "seed", "feedback", "teacher.skip_rate", "dataset", "dataset_sha256", "device",
+             "profile")
+"""config.json keys that are table axes or bookkeeping, not a method's settings."""
+
+
+@dataclass
+class RunRecord:
+    """One run directory (or a sweep cell without one): where it stands and what it reports."""
+
+    path: Path
+    status: str
+    """finished | failed | unfinished | missing"""
+    task: str
+    method: str
+    seed: int
+    skip_rate: float
+    budget: int
+    profile: str | None
+    settings: dict[str, Any]
+    """The resolved config, flattened to dotted keys, minus ``AXIS_KEYS``."""
+    summary: dict | None = None
+    error: str | None = None
+    dataset_sha256: str | None = None
+    variant: str = ""
+    """Label of the settings that set this run apart from the method's other runs ("" = the profile's defaults)."""
+
+    def value(self, key: str) -> float | None:
+        if self.summary is None:
+            return None
+        if key == "policy":
+            return _number(self.summary.get("policy", {}).get("last5_mean"))
+        ratio = _number(self.summary.get("labels", {}).get("clarity_ratio"))
+        return None if ratio is None else 100.0 * ratio
+
+
+def _number(x: Any) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) else None
+
+
+def _flatten(payload: dict, prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in payload.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{dotted}."))
+        else:
+            flat[dotted] = value
+    return flat
+
+
+def _paper_budget(task: str) -> int:
+    from clarify.tasks import get_task
+
+    with contextlib.suppress(ClarifyError):
+        return get_task(task).paper_feedback
+    return 0
+
+
+def _record_from_config(path: Path, config: dict, status: str, summary: dict | None = None,
+                        error: str | None = None) -> RunRecord | None:
+    if not isinstance(config.get("task"), str) or not isinstance(config.get("method"), str):
+        return None
+    flat = _flatten(config)
+    summary = summary if isinstance(summary, dict) else None
+    skip = flat.get("teacher.skip_rate", summary.get("skip_rate") if summary else None)
+    return RunRecord(
+        path=path, status=status, task=config["task"], method=config["method"], seed=int(config.get("seed", 0)),
+        skip_rate=float(skip) if skip is not None else float("nan"),
+        budget=int(config.get("feedback") or _paper_budget(config["task"])), profile=config.get("profile"),
+        settings={k: v for k, v in flat.items() if k not in AXIS_KEYS}, summary=summary, error=error,
+        dataset_sha256=config.get("dataset_sha256"),
+    )
+
+
+def _read_run_dir(path: Path) -> RunRecord | None:
+    """A record for a run directory, or None when ``path`` is not one of ours."""
+    from clarify.sweep import ERROR_FILE, _cell_settings
+
+    run = RunDir(path)
+    summary = config = error = None
+    with contextlib.suppress(ClarifyError):
+        summary = run.read_summary() if run.summary.is_file() else None
+    with contextlib.suppress(ClarifyError):
+        config = run.read_config() if run.config.is_file() else None
+    if summary is None and (path / ERROR_FILE).is_file():
+        with contextlib.suppress(ClarifyError):
+            error = read_json(path / ERROR_FILE)
+    status = "finished" if summary is not None else "failed" if error is not None else "unfinished"
+    message = error.get("error") if isinstance(error, dict) else None
+    if config is None and isinstance(error, dict) and isinstance(error.get("cell"), dict):
+        config = _cell_config(error["cell"], _cell_settings)
+    if config is None and summary is not None:  # a summary alone: its axes, no settings
+        config = {k: summary.get(k) for k in ("task", "method", "seed")}
+        config["teacher"] = {"skip_rate": summary.get("skip_rate")}
+    if config is None:
+        return None
+    return _record_from_config(path, config, status, summary, message)
+
+
+def _cell_config(cell: dict, settings_of) -> dict | None:
+    """The config a sweep cell resolves to (for cells that have not written config.json)."""
+    from clarify.configs import as_dict, resolve
+
+    try:
+        config = as_dict(resolve(cell["profile"], settings_of(cell)))
+    except (ClarifyError, KeyError, TypeError):
+        return None
+    config["feedback"] = config["feedback"] or _paper_budget(config["task"])
+    config["profile"] = cell["profile"]
+    return config
+
+
+def collect_runs(root: str | Path, skip: tuple[Path, ...] = ()) -> tuple[list[RunRecord], dict | None]:
+    """Every run under ``root`` (a sweep's cells first, in its order) and the sweep's payload, if any."""
+    from clarify.sweep import DATA_DIR, ERROR_FILE, _cell_settings, load_sweep
+
+    root = Path(root)
+    if not root.is_dir():
+        raise ClarifyError(f"{root}: not a directory")
+    sweep = load_sweep(root)
+    records: list[RunRecord] = []
+    seen: set[Path] = set()
+    if sweep is not None:
+        for cell in sweep["cells"]:
+            path = (root / cell["path"]).resolve()
+            record = _read_run_dir(path) if path.is_dir() else None
+            if record is None:
+                config = _cell_config(cell, _cell_settings)
+                record = _record_from_config(path, config, "missing") if config else None
+            if record is not None:
+                records.append(record)
+                seen.add(path)
+    skipped = {p.resolve() for p in skip} | {(root / DATA_DIR).resolve()}
+    for folder, subdirs, files in os.walk(root):
+        here = Path(folder).resolve()
+        subdirs[:] = sorted(d for d in subdirs if not d.startswith(".") and (here / d).resolve() not in skipped)
+        if {"config.json", "summary.json", ERROR_FILE} & set(files):
+            subdirs[:] = []  # a run directory: its checkpoints/ and figures/ hold no runs
+            if here not in seen:
+                record = _read_run_dir(here)
+                if record is not None:
+                    records.append(record)
+                    seen.add(here)
+    if not records:
+        raise ClarifyError(f"{root}: no run directories found (no config.json or summary.json below it)")
+    _label_variants(records)
+    return records, sweep
+
+
+def _label_variants(records: list[RunRecord]) -> None:
+    """Label each run by the settings that set it apart from the method's other runs."""
+    from clarify.configs import PROFILES, as_dict, resolve
+
+    defaults: dict[str | None, dict] = {}
+    for profile in {r.profile for r in records}:
+        name = profile if profile in PROFILES else "paper"
+        flat = _flatten(as_dict(resolve(name)))
+        defaults[profile] = {k: v for k, v in flat.items() if k not in AXIS_KEYS}
+    for method in {r.method for r in records}:
+        runs = [r for r in records if r.method == method]
+        variants = {json.dumps(r.settings, sort_keys=True, default=str): r for r in runs}
+        if len(variants) == 1:
+            continue
+        # A key some configs lack was added to the code later: those runs had its default, so only
+        # keys every config holds can tell runs apart.
+        keys = sorted(set.intersection(*(set(r.settings) for r in variants.values())))
+        differing = [k for k in keys
+                     if len({json.dumps(r.settings.get(k), default=str) for r in variants.values()}) > 1]
+        show_profile = len({r.profile for r in runs}) > 1
+        short = {k: k.rsplit(".", 1)[-1] for k in differing}
+        if len(set(short.values())) < len(short):
+            short = {k: k for k in differing}
+        for record in runs:
+            base = defaults[record.profile]
+            parts = [f"profile {record.profile}"] if show_profile else []
+            changed = [k for k in differing if record.settings.get(k) != base.get(k)]
+            if not show_profile or len(changed) <= 3:
+                parts += [f"{short[k]}={_format_setting(record.settings.get(k))}" for k in changed]
+            else:
+                parts.append(f"{len(changed)} settings changed")
+            record.variant = ", ".join(parts)
+
+
+def _format_setting(value: Any) -> str:
+    if isinstance(value, bool) or value is None:
+        return str(value).lower()
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _asks_queries(method: str, records: list[RunRecord]) -> bool:
+    from clarify.methods import get_method
+
+    try:
+        return get_method(method).selector is not None
+    except ClarifyError:  # a method this version does not know: trust its summaries
+        return any((r.summary or {}).get("labels", {}).get("total", 0) for r in records if r.method == method)
+
+
+@dataclass
+class CellStats:
+    """One table cell: the finished seeds' values and what the other asked seeds are doing."""
+
+    values: list[float]
+    seeds: int
+    """Distinct seeds asked for (found in any state)."""
+    failed: int
+    unfinished: int
+    datasets: int
+    """Distinct dataset digests among the finished runs (> 1: the cell pools different data)."""
+
+    @property
+    def mean(self) -> float | None:
+        return float(np.mean(self.values)) if self.values else None
+
+    @property
+    def std(self) -> float | None:
+        return float(np.std(self.values)) if self.values else None
+
+    @property
+    def status(self) -> str:
+        if self.values:
+            return "finished" if len(self.values) >= self.seeds else "partial"
+        if self.failed:
+            return "failed"
+        return "unfinished" if self.unfinished else "missing"
+
+    def text(self, digits: int, asked: int, suffix: str = "") -> str:
+        if not self.values:
+            if self.failed:
+                return f"failed ({self.failed}/{max(asked, self.seeds)})"
+            if self.unfinished:
+                return f"unfinished ({self.unfinished}/{max(asked, self.seeds)})"
+            return "missing"
+        body = f"{self.mean:.{digits}f}{suffix}"
+        if len(self.values) > 1:
+            body += f" ± {self.std:.{digits}f}{suffix}"
+        return body
+
+    def note(self, asked: int) -> str:
+        notes = []
+        if len(self.values) < asked and self.values:
+            notes.append(f"{len(self.values)}/{asked} seeds")
+        if self.values and self.failed:
+            notes.append(f"{self.failed} failed")
+        if self.datasets > 1:
+            notes.append(f"{self.datasets} datasets")
+        return f" ({'; '.join(notes)})" if notes else ""
+
+
+def _stats(records: list[RunRecord], key: str) -> CellStats:
+    by_seed: dict[int, RunRecord] = {}
+    rank = {"finished": 0, "unfinished": 1, "failed": 2, "missing": 3}
+    for record in records:  # one run per seed: a finished copy wins over a failed one
+        if record.seed not in by_seed or rank[record.status] < rank[by_seed[record.seed].status]:
+            by_seed[record.seed] = record
+    chosen = list(by_seed.values())
+    values = [v for r in chosen if r.status == "finished" and (v := r.value(key)) is not None]
+    return CellStats(
+        values=values, seeds=len(chosen), failed=sum(r.status == "failed" for r in chosen),
+        unfinished=sum(r.status == "unfinished" for r in chosen),
+        datasets=len({r.dataset_sha256 for r in chosen if r.status == "finished" and r.dataset_sha256}),
+    )
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+    csv_rows: list[dict]
+    notes: list[str] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        lines = [f"### {self.title}", ""]
+        lines.append("| " + " | ".join(self.header) + " |")
+        lines.append("|" + "|".join("---" if i < 2 else "---:" for i in range(len(self.header))) + "|")
+        lines += ["| " + " | ".join(row) + " |" for row in self.rows]
+        if self.notes:
+            lines += ["", *self.notes]
+        return "\n".join(lines) + "\n"
+
+    def csv(self) -> str:
+        import csv
+
+        buffer = io.StringIO()
+        fields = ["table", "block", "row", "column", "mean", "std", "seeds_finished", "seeds_asked", "failed",
+                  "unfinished", "status", "paper_mean", "paper_std"]
+        writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
+        writer.writeheader()
+        for row in self.csv_rows:
+            writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in fields})
+        return buffer.getvalue()
+
+
+def _method_order(method: str) -> tuple[int, str]:
+    return (TABLE1_ORDER.index(method) if method in TABLE1_ORDER else len(TABLE1_ORDER), method)
+
+
+def _row_label(method: str, variant: str) -> str:
+    return f"{method} ({variant})" if variant else method
+
+
+def _digits(records: list[RunRecord], key: str) -> int:
+    return 2 if key == "policy" else 1
+
+
+def _mark(texts: dict[Any, str], means: dict[Any, float]) -> dict[Any, str]:
+    """Best in bold, second best in italics (only when at least two rows have a value)."""
+    ranked = sorted({m for m in means.values()}, reverse=True)
+    if len(means) < 2:
+        return texts
+    out = dict(texts)
+    for row, mean in means.items():
+        if mean == ranked[0]:
+            out[row] = f"**{texts[row]}**"
+        elif len(ranked) > 1 and mean == ranked[1]:
+            out[row] = f"_{texts[row]}_"
+    return out
+
+
+def _table_budget(records: list[RunRecord], task: str) -> int | None:
+    """The budget Table 1 shows for a task: the paper's when runs have it, else the most common one."""
+    budgets = [r.budget for r in records if r.task == task]
+    if not budgets:
+        return None
+    paper = _paper_budget(task)
+    if paper in budgets:
+        return paper
+    return max(set(budgets), key=lambda b: (budgets.count(b), b))
+
+
+def _grid_table(
+    name: str, title: str, records: list[RunRecord], key: str, paper: bool,
+    paper_value: Callable[[float | None, str, str], tuple[float, float | None] | None],
+    include_queryless: bool = True, methods: Iterable[str] | None = None, suffix: str = "",
+) -> Table | None:
+    """Rows (skip rate, method variant) x columns tasks, as the paper's Tables 1 and 3."""
+    tasks = list(dict.fromkeys(_task_order(r.task) for r in records))
+    tasks = [t for _, t in sorted(tasks)]
+    chosen = [r for r in records if methods is None or r.method in methods]
+    queryless = {m for m in {r.method for r in chosen} if not _asks_queries(m, records)}
+    asking = [r for r in chosen if r.method not in queryless]
+    budgets = {t: _table_budget(asking, t) for t in tasks}
+    blocks: list[tuple[float | None, list[RunRecord]]] = []
+    if include_queryless and queryless:
+        blocks.append((None, [r for r in chosen if r.method in queryless]))
+    for skip in sorted({r.skip_rate for r in asking}):
+        blocks.append((skip, [r for r in asking if r.skip_rate == skip and r.budget == budgets[r.task]]))
+    if not any(group for _, group in blocks):
+        return None
+    header = ["Skip rate", "Algorithm", *tasks]
+    rows, csv_rows = [], []
+    digits = _digits(records, key)
+    for skip, group in blocks:
+        row_keys = sorted({(r.method, r.variant) for r in group}, key=lambda mv: (_method_order(mv[0]), mv[1]))
+        cells = {(mv, t): _stats([r for r in group if (r.method, r.variant) == mv and r.task == t], key)
+                 for mv in row_keys for t in tasks}
+        asked = max((c.seeds for c in cells.values()), default=0)
+        texts = {}
+        for mv in row_keys:
+            for t in tasks:
+                stats = cells[(mv, t)]
+                text = stats.text(digits, asked, suffix) + stats.note(asked)
+                texts[(mv, t)] = text
+                reference = paper_value(skip, mv[0], t) if paper and not mv[1] else None
+                csv_rows.append({"table": name, "block": "-" if skip is None else skip, "row": _row_label(*mv),
+                                 "column": t, "mean": stats.mean, "std": stats.std,
+                                 "seeds_finished": len(stats.values), "seeds_asked": max(asked, stats.seeds),
+                                 "failed": stats.failed, "unfinished": stats.unfinished, "status": stats.status,
+                                 "paper_mean": reference[0] if reference else None,
+                                 "paper_std": reference[1] if reference else None})
+        for t in tasks:
+            means = {mv: cells[(mv, t)].mean for mv in row_keys if cells[(mv, t)].mean is not None}
+            marked = _mark({mv: texts[(mv, t)] for mv in means}, means) if skip is not None else {}
+            for mv in means:
+                texts[(mv, t)] = marked.get(mv, texts[(mv, t)])
+        for mv in row_keys:
+            row = ["-" if skip is None else f"{skip:g}", _row_label(*mv)]
+            for t in tasks:
+                text = texts[(mv, t)]
+                reference = paper_value(skip, mv[0], t) if paper and not mv[1] else None
+                if reference is not None:
+                    mean, std = reference
+                    spread = f" ± {std:.{digits}f}" if std is not None else ""
+                    text += f" (paper {mean:.{digits}f}{suffix}{spread})"
+                row.append(text)
+            rows.append(row)
+    notes = ["Mean ± std over seeds (population std); **best**, _second best_ per column and skip rate."]
+    off = [f"{t} {b} (paper {_paper_budget(t)})" for t, b in budgets.items() if b is not None and b != _paper_budget(t)]
+    if off:
+        notes.append("Feedback budgets: " + ", ".join(off) + ".")
+    return Table(name, title, header, rows, csv_rows, notes)
+
+
+def _task_order(task: str) -> tuple[int, str]:
+    from clarify.tasks import task_names
+
+    names = task_names()
+    return (names.index(task) if task in names else len(names), task)
+
+
+def table1(records: list[RunRecord], paper: bool) -> Table | None:
+    from clarify.paper_results import TABLE1
+
+    def reference(skip, method, task):
+        if method == "iql-gt":  # the paper's IQL row: the true reward, no skip rate
+            return TABLE1[None]["iql-gt"].get(task)
+        return TABLE1.get(skip, {}).get(method, {}).get(task)
+
+    return _grid_table("table1", "Table 1: policy performance (success rate % on Metaworld, return on DMControl; "
+                       "mean of the last 5 evaluations)", records, "policy", paper, reference)
+
+
+def table3(records: list[RunRecord], paper: bool) -> Table | None:
+    from clarify.paper_results import TABLE3
+
+    def reference(skip, method, task):
+        value = TABLE3.get(method, {}).get(task) if skip == 0.5 else None
+        return (value, None) if value is not None else None
+
+    return _grid_table("table3", "Table 3: clarity ratio (% of labelled queries the teacher could answer)",
+                       records, "clarity", paper, reference, include_queryless=False, suffix="%")
+
+
+def table2(records: list[RunRecord], paper: bool) -> Table | None:
+    """Rows budget x columns (task, method): only for (task, method, skip rate) with two or more budgets."""
+    from clarify.paper_results import TABLE2
+
+    asking = [r for r in records if _asks_queries(r.method, records) and not r.variant]
+    columns = sorted({(r.skip_rate, r.task, r.method) for r in asking},
+                     key=lambda c: (c[0], _task_order(c[1]), _method_order(c[2])))
+    columns = [c for c in columns if len({r.budget for r in asking if (r.skip_rate, r.task, r.method) == c}) > 1]
+    if not columns:
+        return None
+    budgets = sorted({r.budget for r in asking if (r.skip_rate, r.task, r.method) in columns})
+    header = ["Queries", "", *[f"{t} {m} (eps {s:g})" for s, t, m in columns]]
+    rows, csv_rows = [], []
+    cells = {(b, c): _stats([r for r in asking if (r.skip_rate, r.task, r.method) == c and r.budget == b], "policy")
+             for b in budgets for c in columns}
+    asked = max(c.seeds for c in cells.values())
+    for budget in budgets:
+        row = [str(budget), ""]
+        for column in columns:
+            stats = cells[(budget, column)]
+            text = stats.text(2, asked) + stats.note(asked)
+            reference = TABLE2.get(column[1], {}).get(column[2], {}).get(budget) if paper and column[0] == 0.5 else None
+            if reference:
+                text += f" (paper {reference[0]:.2f} ± {reference[1]:.2f})"
+            row.append(text)
+            csv_rows.append({"table": "table2", "block": column[0], "row": budget, "column": f"{column[1]} {column[2]}",
+                             "mean": stats.mean, "std": stats.std, "seeds_finished": len(stats.values),
+                             "seeds_asked": max(asked, stats.seeds), "failed": stats.failed,
+                             "unfinished": stats.unfinished, "status": stats.status,
+                             "paper_mean": reference[0] if reference else None,
+                             "paper_std": reference[1] if reference else None})
+        rows.append(row)
+    return Table("table2", "Table 2: policy performance by number of queries", header, rows, csv_rows,
+                 ["Mean ± std over seeds of the last-5-evaluation mean."])
+
+
+def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool, axis: Callable[[RunRecord], Any],
+                    keep: Callable[[RunRecord], bool], label: Callable[[Any], str],
+                    reference: Callable[[Any, str], tuple[float, float] | None]) -> Table | None:
+    """CLARIFY's runs at skip rate 0.5 with ``keep``, one row per value of ``axis`` (needs two or more)."""
+    runs = [r for r in records if r.method == "clarify" and r.skip_rate == 0.5 and keep(r)]
+    runs = [r for r in runs if r.budget == _table_budget(runs, r.task)]
+    values = sorted({axis(r) for r in runs}, key=str, reverse=True)
+    if len(values) < 2:
+        return None
+    tasks = [t for _, t in sorted({_task_order(r.task) for r in runs})]
+    cells = {(v, t): _stats([r for r in runs if axis(r) == v and r.task == t], "policy") for v in values for t in tasks}
+    asked = max(c.seeds for c in cells.values())
+    texts = {k: c.text(2, asked) + c.note(asked) for k, c in cells.items()}
+    for t in tasks:
+        means = {v: cells[(v, t)].mean for v in values if cells[(v, t)].mean is not None}
+        for v, text in _mark({v: texts[(v, t)] for v in means}, means).items():
+            texts[(v, t)] = text
+    rows, csv_rows = [], []
+    for v in values:
+        row = [label(v), ""]
+        for t in tasks:
+            ref = reference(v, t) if paper else None
+            row.append(texts[(v, t)] + (f" (paper {ref[0]:.2f} ± {ref[1]:.2f})" if ref else ""))
+            stats = cells[(v, t)]
+            csv_rows.append({"table": name, "block": 0.5, "row": label(v), "column": t, "mean": stats.mean,
+                             "std": stats.std, "seeds_finished": len(stats.values),
+                             "seeds_asked": max(asked, stats.seeds),
+                             "failed": stats.failed, "unfinished": stats.unfinished, "status": stats.status,
+                             "paper_mean": ref[0] if ref else None, "paper_std": ref[1] if ref else None})
+        rows.append(row)
+    return Table(name, title, ["Variant", "", *tasks], rows, csv_rows,
+                 ["CLARIFY at skip rate 0.5; mean ± std over seeds of the last-5-evaluation mean."])
+
+
+def _selector(record: RunRecord) -> str:
+    return record.settings.get("selection.selector") or "rejection"
+
+
+def _losses(record: RunRecord) -> tuple[bool, bool]:
+    settings = record.settings
+    return bool(settings.get("encoder.use_amb_loss", True)), bool(settings.get("encoder.use_quad_loss", True))
+
+
+def _others_default(record: RunRecord, ignore: tuple[str, ...]) -> bool:
+    """True when the run's variant differs from the profile's defaults only in ``ignore``d settings."""
+    names = [part.split("=")[0] for part in record.variant.split(", ") if part and not part.startswith("profile ")]
+    return all(any(key.endswith(n) for key in ignore) for n in names)
+
+
+def table4(records: list[RunRecord], paper: bool) -> Table | None:
+    from clarify.paper_results import TABLE4
+
+    return _ablation_table(
+        "table4", "Table 4: query selection (rejection sampling vs. the rho_clr-density selector)", records, paper,
+        axis=_selector, keep=lambda r: _losses(r) == (True, True) and _others_default(r, ("selection.selector",)),
+        label=lambda v: "CLARIFY (rejection sampling)" if v == "rejection" else f"{v}-based",
+        reference=lambda v, t: TABLE4.get(v, {}).get(t))
+
+
+def table6(records: list[RunRecord], paper: bool) -> Table | None:
+    from clarify.paper_results import TABLE6
+
+    def label(v):
+        return f"L_amb {'on' if v[0] else 'off'}, L_quad {'on' if v[1] else 'off'}"
+
+    return _ablation_table(
+        "table6", "Table 6: CLARIFY with and without L_amb and L_quad", records, paper, axis=_losses,
+        keep=lambda r: _selector(r) == "rejection"
+        and _others_default(r, ("encoder.use_amb_loss", "encoder.use_quad_loss")),
+        label=label, reference=lambda v, t: TABLE6.get(v, {}).get(t))
+
+
+def status_table(records: list[RunRecord]) -> Table:
+    """Counts by state, and each failed run with its error."""
+    counts = {s: sum(r.status == s for r in records) for s in ("finished", "unfinished", "failed", "missing")}
+    rows = [[s, str(n)] for s, n in counts.items()]
+    notes = [f"- failed: `{r.path}`: {r.error}" for r in records if r.status == "failed"]
+    return Table("status", "Runs", ["State", "Runs"], rows, [], notes)
+
+
+@dataclass
+class Report:
+    tables: list[Table]
+    files: list[Path]
+
+    @property
+    def markdown(self) -> str:
+        return "\n".join(t.markdown() for t in self.tables)
+
+
+def write_report(root: str | Path, out: str | Path | None = None, paper: bool = False) -> Report:
+    """The paper's tables (Markdown and CSV) and figures for every run under ``root``, into ``out``
+    (default ``root/report``)."""
+    root = Path(root)
+    out = Path(out) if out is not None else root / "report"
+    records, _ = collect_runs(root, skip=(out,))
+    tables = [t for build in (table1, table2, table3, table4, table6) if (t := build(records, paper)) is not None]
+    tables.append(status_table(records))
+    try:
+        (out / "figures").mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise os_error(out, error) from None
+    files: list[Path] = []
+    for table in tables:
+        if table.csv_rows:
+            files.append(atomic_write(out / f"{table.name}.md", lambda tmp, t=table: tmp.write_text(t.markdown())))
+            files.append(atomic_write(out / f"{table.name}.csv", lambda tmp, t=table: tmp.write_text(t.csv())))
+    report = Report(tables, files)
+    files.append(atomic_write(out / "report.md", lambda tmp: tmp.write_text(report.markdown)))
+    files += plot_sweep(records, out / "figures")
+    return report
+
+
+def _curves(records: list[RunRecord]) -> dict[str, list[tuple[list, list]]]:
+    """Per run: the policy's evaluation curve and the per-round batch clarity, from metrics.jsonl."""
+    out: dict[str, list[tuple[list, list]]] = {"policy": [], "clarity": []}
+    for record in records:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                events = RunDir(record.path).read_metrics()
+            except ClarifyError:
+                continue
+        evals = [e for e in events if e.get("event") == "eval" and _has(e, "step", "score")]
+        rounds = [e for e in events if e.get("event") == "round" and _has(e, "labels_total", "batch_clarity_ratio")]
+        out["policy"].append(([e["step"] for e in evals], [e["score"] for e in evals]))
+        out["clarity"].append(([e["labels_total"] for e in rounds], [e["batch_clarity_ratio"] for e in rounds]))
+    return out
+
+
+def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
+    """Learning curves and clarity per round: one figure per skip rate, a panel per task, a line per method
+    (mean over finished seeds, shaded ± std), at the budget Table 1 shows."""
+    finished = [r for r in records if r.status == "finished"]
+    if not finished:
+        return []
+    plt = _plt()
+    written = []
+    tasks = [t for _, t in sorted({_task_order(r.task) for r in finished})]
+    budgets = {t: _table_budget(finished, t) for t in tasks}
+    for skip in sorted({r.skip_rate for r in finished if not math.isnan(r.skip_rate)}):
+        runs = [r for r in finished if r.budget == budgets[r.task]
+                and (r.skip_rate == skip or not _asks_queries(r.method, records))]
+        figures = (("policy", "score", "learning_curves"), ("clarity", "batch clarity ratio", "clarity_per_round"))
+        for kind, ylabel, name in figures:
+            fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
+            drawn = False
+            for ax, task in zip(axes[0], tasks):
+                lines = sorted({(r.method, r.variant) for r in runs if r.task == task},
+                               key=lambda mv: (_method_order(mv[0]), mv[1]))
+                for i, mv in enumerate(lines):
+                    curves = _curves([r for r in runs if r.task == task and (r.method, r.variant) == mv])[kind]
+                    points: dict[float, list[float]] = {}
+                    for xs, ys in curves:
+                        for x, y in zip(xs, ys):
+                            points.setdefault(x, []).append(y)
+                    if not points:
+                        continue
+                    x = np.array(sorted(points))
+                    mean = np.array([np.mean(points[v]) for v in x])
+                    std = np.array([np.std(points[v]) for v in x])
+                    ax.plot(x, mean, "o-", ms=3, color=f"C{i}", label=_row_label(*mv))
+                    ax.fill_between(x, mean - std, mean + std, color=f"C{i}", alpha=0.2)
+                    drawn = True
+                ax.set(title=task, xlabel="IQL updates" if kind == "policy" else "labels", ylabel=ylabel)
+                if ax.has_data():
+                    ax.legend(fontsize=7)
+            fig.suptitle(f"skip rate {skip:g}")
+            fig.tight_layout()
+            if drawn:
+                written.append(_save(fig, folder / f"{name}_eps{skip:g}.png", plt))
+            else:
+                plt.close(fig)
+    return written

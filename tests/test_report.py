@@ -1,0 +1,137 @@
+"""clarify report: the paper's tables from run directories (hand-made here, so every number is known)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from clarify.cli import main
+from clarify.configs import as_dict, resolve
+from clarify.errors import ClarifyError
+from clarify.report import collect_runs, write_report
+from clarify.sweep import ERROR_FILE, build_grid, check_or_write_sweep_file
+
+
+def fake_run(root: Path, task="dial-turn", method="mr", seed=0, skip=0.5, score=50.0, clarity=0.5, feedback=None,
+             profile="smoke", settings=None, status="finished") -> Path:
+    """A run directory as the pipeline leaves it (config.json, metrics.jsonl, summary.json when finished)."""
+    overrides = {"task": task, "method": method, "seed": seed, "teacher": {"skip_rate": skip}, **(settings or {})}
+    if feedback is not None:
+        overrides["feedback"] = feedback
+    config = as_dict(resolve(profile, overrides))
+    config |= {"feedback": config["feedback"] or 1000, "profile": profile, "dataset": f"/data/{task}.h5",
+               "dataset_sha256": f"sha-{task}"}
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "config.json").write_text(json.dumps(config))
+    events = [{"event": "round", "round": 0, "labels_total": 50, "batch_clarity_ratio": clarity,
+               "clarity_ratio": clarity},
+              {"event": "eval", "step": 10, "score": score / 2}, {"event": "eval", "step": 20, "score": score}]
+    (root / "metrics.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    if status == "finished":
+        total = config["feedback"] if method != "iql-gt" else 0
+        summary = {"task": task, "method": method, "seed": seed, "skip_rate": skip,
+                   "labels": {"total": total, "clear": int(total * clarity), "no_cop": total - int(total * clarity),
+                              "clarity_ratio": clarity if total else None},
+                   "reward": {"pair_accuracy": 0.9, "return_spearman": 0.8},
+                   "policy": {"metric": "success_rate", "last5_mean": score, "curve": [[10, score / 2], [20, score]]},
+                   "wall_time_s": 1.0}
+        (root / "summary.json").write_text(json.dumps(summary))
+    elif status == "failed":
+        (root / ERROR_FILE).write_text(json.dumps({"error": "boom: dataset is broken"}))
+    return root
+
+
+def row(markdown: str, label: str) -> list[str]:
+    """The cells of the table row whose Algorithm column is ``label``."""
+    for line in markdown.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 2 and cells[1] == label:
+            return cells[2:]
+    raise AssertionError(f"no row {label!r} in\n{markdown}")
+
+
+def test_table1_on_a_plain_tree_of_run_directories(tmp_path):
+    results = tmp_path / "results"
+    for seed, (mr, oprl, clarify) in enumerate([(10.0, 40.0, 70.0), (20.0, 60.0, 90.0), (30.0, 50.0, 80.0)]):
+        fake_run(results / "a" / f"mr-{seed}", method="mr", seed=seed, score=mr)
+        fake_run(results / "b" / "nested" / f"oprl-{seed}", method="oprl", seed=seed, score=oprl)
+        fake_run(results / f"clarify-{seed}", method="clarify", seed=seed, score=clarify)
+        # A second task where clarify has two seeds only and oprl none at all.
+        if seed < 2:
+            fake_run(results / f"hammer-clarify-{seed}", task="hammer", method="clarify", seed=seed, score=5.0)
+        fake_run(results / f"hammer-mr-{seed}", task="hammer", method="mr", seed=seed, score=1.0)
+    (results / "a" / "mr-0" / "checkpoints" / "junk").mkdir(parents=True)  # not searched: inside a run
+    report = write_report(results, paper=True)
+    table = report.tables[0].markdown()
+    assert row(table, "mr")[0].startswith("20.00 ± 8.16 (paper 14.46 ± 5.27)")
+    assert row(table, "oprl")[0].startswith("_50.00 ± 8.16_")  # second best
+    assert row(table, "clarify")[0].startswith("**80.00 ± 8.16**")  # best
+    assert row(table, "clarify")[1].startswith("**5.00 ± 0.00 (2/3 seeds)**")
+    assert row(table, "oprl")[1].startswith("missing")
+    assert "0.00" not in row(table, "oprl")[1]
+    with open(results / "report" / "table1.csv") as f:
+        records = list(csv.DictReader(f))
+    hammer_oprl = next(r for r in records if r["row"] == "oprl" and r["column"] == "hammer")
+    assert (hammer_oprl["status"], hammer_oprl["mean"], hammer_oprl["seeds_finished"]) == ("missing", "", "0")
+    assert (results / "report" / "figures" / "learning_curves_eps0.5.png").is_file()
+    assert (results / "report" / "figures" / "clarity_per_round_eps0.5.png").is_file()
+
+
+def test_sweep_cells_missing_failed_and_unfinished_are_shown_as_such(tmp_path, capsys):
+    grid = build_grid(tasks="dial-turn,hammer", methods="mr,clarify", seeds="0,1", skip_rates="0.5", profile="smoke")
+    check_or_write_sweep_file(tmp_path, grid, ["test"])
+    paths = {c.path: c for c in grid.cells}
+    fake_run(tmp_path / "dial-turn/mr/eps0.5/seed0", method="mr", seed=0, score=40.0, clarity=0.4)
+    fake_run(tmp_path / "dial-turn/mr/eps0.5/seed1", method="mr", seed=1, score=60.0, clarity=0.6)
+    fake_run(tmp_path / "dial-turn/clarify/eps0.5/seed0", method="clarify", seed=0, score=70.0, clarity=0.8)
+    fake_run(tmp_path / "dial-turn/clarify/eps0.5/seed1", method="clarify", seed=1, status="failed")
+    fake_run(tmp_path / "hammer/mr/eps0.5/seed0", task="hammer", method="mr", seed=0, status="failed")
+    fake_run(tmp_path / "hammer/mr/eps0.5/seed1", task="hammer", method="mr", seed=1, status="unfinished")
+    assert len(paths) == 8
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "tables")]) == 0
+    out = capsys.readouterr().out
+    table1 = out.split("### Table 3")[0]
+    assert row(table1, "mr") == ["_50.00 ± 10.00_", "failed (1/2)"]
+    assert row(table1, "clarify") == ["**70.00 (1/2 seeds; 1 failed)**", "missing"]
+    table3 = out.split("### Table 3")[1].split("###")[0]
+    assert row(table3, "mr")[0] == "_50.0% ± 10.0%_" and row(table3, "clarify")[0] == "**80.0% (1/2 seeds; 1 failed)**"
+    assert "| finished | 3 |" in out and "| failed | 2 |" in out and "| missing | 2 |" in out
+    assert "| unfinished | 1 |" in out and "boom: dataset is broken" in out
+    assert (tmp_path / "tables" / "table1.md").is_file() and not (tmp_path / "report").exists()
+
+
+def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):
+    for seed in (0, 1):
+        for budget, mr, clarify in ((100, 10.0, 30.0), (500, 20.0, 60.0)):
+            fake_run(tmp_path / f"fb{budget}/mr{seed}", method="mr", seed=seed, score=mr, feedback=budget)
+            fake_run(tmp_path / f"fb{budget}/clarify{seed}", method="clarify", seed=seed, score=clarify,
+                     feedback=budget)
+        for amb, quad, score in ((False, False, 1.0), (True, False, 2.0), (False, True, 3.0)):
+            fake_run(tmp_path / f"abl-{amb}-{quad}/{seed}", method="clarify", seed=seed, score=score, feedback=500,
+                     settings={"encoder": {"use_amb_loss": amb, "use_quad_loss": quad}})
+        fake_run(tmp_path / f"density/{seed}", method="clarify", seed=seed, score=4.0, feedback=500,
+                 settings={"selection": {"selector": "density"}})
+    tables = {t.name: t for t in write_report(tmp_path, paper=True).tables}
+    assert set(tables) == {"table1", "table2", "table3", "table4", "table6", "status"}
+    budget = tables["table2"].markdown()
+    assert "| 100 |  | 10.00 ± 0.00 (paper 49.50 ± 10.16) | 30.00 ± 0.00 (paper 59.50 ± 4.67) |" in budget
+    components = tables["table6"].markdown()
+    assert "| L_amb on, L_quad on |  | **60.00 ± 0.00** (paper 77.50 ± 3.01) |" in components
+    assert "| L_amb off, L_quad off |  | 1.00 ± 0.00 (paper 63.20 ± 4.79) |" in components
+    selection = tables["table4"].markdown()
+    assert "| density-based |  | _4.00 ± 0.00_ (paper 61.33 ± 5.31) |" in selection
+    main_table = tables["table1"].markdown()
+    assert "clarify (use_amb_loss=false, use_quad_loss=false)" in main_table
+    assert "clarify (selector=density)" in main_table
+    assert "Feedback budgets: dial-turn 500 (paper 1000)" in main_table  # the most common budget, said so
+
+
+def test_report_refuses_a_folder_without_runs(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ClarifyError, match="no run directories found"):
+        collect_runs(tmp_path / "empty")
+    with pytest.raises(ClarifyError, match="not a directory"):
+        collect_runs(tmp_path / "nope")

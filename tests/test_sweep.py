@@ -1,0 +1,234 @@
+"""clarify sweep: grids, validation before any file, kill and restart, failed cells, the Ray backend."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clarify.cli import main
+from clarify.errors import ClarifyError
+from clarify.sweep import ERROR_FILE, SWEEP_FILE, build_grid, check_or_write_sweep_file, parse_list, parse_set
+
+# Tiny runs: a few IQL updates and one evaluation episode, on 4-episode scripted datasets.
+TINY = ["--profile", "smoke", "--set", "iql.num_updates=20", "--set", "iql.eval_every=10",
+        "--set", "iql.eval_episodes=1", "--episodes", "4"]
+GRID = ["--tasks", "dial-turn,hammer", "--methods", "mr,oprl", "--seeds", "0,1", "--skip-rates", "0.5"]
+
+
+def sweep_command(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "clarify.cli", "sweep", *GRID, *TINY, "--workers", "2", *extra, "--out", str(out)]
+
+
+def child_env() -> dict[str, str]:
+    return os.environ | {"MUJOCO_GL": "egl", "RAY_USAGE_STATS_ENABLED": "0", "PYTHONUNBUFFERED": "1"}
+
+
+def summaries(root: Path) -> dict[str, float]:
+    return {str(p.parent.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("summary.json")}
+
+
+# -- grids ----------------------------------------------------------------------------------------
+
+
+def test_grid_names_what_varies_and_runs_queryless_methods_once():
+    grid = build_grid(tasks="dial-turn", methods="mr,iql-gt", seeds="0-1", skip_rates="0.5,0.7",
+                      profile="smoke", sets=["encoder.use_amb_loss=true,false", "iql.num_updates=20"])
+    paths = [c.path for c in grid.cells]
+    assert "dial-turn/mr/eps0.7_use_amb_loss=false/seed1" in paths
+    assert not any("num_updates" in p for p in paths)  # a fixed override is in the config, not the path
+    gt = [c for c in grid.cells if c.method == "iql-gt"]
+    assert sorted((c.seed, c.skip_rate) for c in gt) == [(0, 0.5), (0, 0.5), (1, 0.5), (1, 0.5)]  # 2 amb values
+    assert len(paths) == len(set(paths)) == 2 * 2 * 2 + 4
+    assert [c.seed for c in grid.cells] == sorted(c.seed for c in grid.cells)  # seed-major order
+    assert all(c.config().iql.num_updates == 20 for c in grid.cells)
+
+
+def test_presets_lay_out_the_paper_grids():
+    table2 = build_grid(preset="table2")
+    assert {c.feedback for c in table2.cells} == {100, 500, 1000, 2000}
+    assert {c.task for c in table2.cells} == {"dial-turn", "sweep-into"}
+    assert len(table2.cells) == 2 * 2 * 4 * 6
+    table1 = build_grid(preset="table1", seeds="0")
+    walker = next(c for c in table1.cells if c.task == "walker-walk")
+    assert (walker.data.source, walker.data.quality, walker.config().feedback) == ("sac", 1.0, 0)
+    assert next(c for c in table1.cells if c.task == "box-close").data.quality == 9.0
+    ablations = build_grid(preset="ablations", seeds="0", tasks="dial-turn")
+    settings = sorted(tuple(sorted(dict(c.overrides).items())) for c in ablations.cells)
+    assert len(settings) == 5 and (("selection.selector", "density"),) in settings
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--set", "iql.nope=1"], "no setting 'nope' in iql"),
+        (["--set", "iql.num_updates=ten"], "'ten' is not a valid int"),
+        (["--set", "teacher.skip_rate=0.1"], "use --skip-rates"),
+        (["--feedback", "10"], "smaller than one round"),
+        (["--set", "selection.selector=rejection"], "trains no encoder"),
+        (["--set", "reward.members=0"], "reward.members must be >= 1"),
+    ],
+)
+def test_a_bad_grid_fails_in_one_line_and_writes_nothing(tmp_path, capsys, options, message):
+    out = tmp_path / "sweep"
+    code = main(["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
+                 *options, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_parsers():
+    assert parse_list("0-2,5", "--seeds", int) == [0, 1, 2, 5]
+    assert parse_set("encoder.use_quad_loss=True,false") == ("encoder.use_quad_loss", [True, False])
+    assert parse_set("teacher.rationality=none,2") == ("teacher.rationality", [None, 2.0])
+    with pytest.raises(ClarifyError, match="given more than once"):
+        parse_list("1,1", "--seeds", int)
+    with pytest.raises(ClarifyError, match="not one of"):
+        parse_set("iql.actor=stochastic")
+
+
+def test_another_grid_on_the_same_directory_is_refused(tmp_path):
+    grid = build_grid(tasks="dial-turn", methods="mr", seeds="0,1", skip_rates="0.5", profile="smoke")
+    assert check_or_write_sweep_file(tmp_path, grid, ["clarify"]) is False
+    same = build_grid(tasks="dial-turn", methods="mr", seeds="1,0", skip_rates="0.5", profile="smoke")
+    assert check_or_write_sweep_file(tmp_path, same, ["clarify"]) is True
+    other = build_grid(tasks="dial-turn", methods="mr", seeds="0,1,2", skip_rates="0.5", profile="smoke")
+    with pytest.raises(ClarifyError, match=r"holds another sweep \(this grid adds 1 cell"):
+        check_or_write_sweep_file(tmp_path, other, ["clarify"])
+    before = (tmp_path / SWEEP_FILE).read_text()
+    assert main(["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
+                 "--profile", "smoke", "--out", str(tmp_path)]) == 2
+    assert (tmp_path / SWEEP_FILE).read_text() == before
+
+
+# -- running --------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_sweep_survives_a_kill_and_resumes(tmp_path):
+    """2 tasks x 2 methods x 2 seeds on the local backend, killed once a cell has finished and another
+    has checkpointed a round, then restarted: nothing finished runs again, no label is lost."""
+    out = tmp_path / "sweep"
+    command = sweep_command(out, "--feedback", "150")  # three rounds: a kill lands between rounds
+    first = subprocess.Popen(command, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+    interrupted: dict[str, dict] = {}
+    deadline = time.time() + 600
+    try:
+        while time.time() < deadline and first.poll() is None:
+            done = summaries(out) if out.exists() else {}
+            checkpointed = [p.parent.parent for p in out.glob("*/*/*/*/checkpoints/loop.pt")]
+            running = [p for p in checkpointed if not (p / "summary.json").exists()]
+            if done and running:
+                os.killpg(first.pid, signal.SIGKILL)
+                break
+            time.sleep(0.05)
+    finally:
+        if first.poll() is None:
+            os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+    assert first.returncode == -signal.SIGKILL, "the sweep ended before a kill could land"
+    finished_before = summaries(out)
+    time.sleep(0.5)  # let the killed workers' files settle; the kernel has already dropped their locks
+    for run in (p.parent.parent for p in out.glob("*/*/*/*/checkpoints/loop.pt")):
+        if not (run / "summary.json").exists() and (run / "labels.npz").exists():
+            labels = np.load(run / "labels.npz")
+            interrupted[str(run.relative_to(out))] = {k: labels[k].copy() for k in labels.files}
+    assert finished_before and interrupted
+
+    second = subprocess.run(command, env=child_env(), capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert f"{len(finished_before)} finished before" in second.stdout
+    after = summaries(out)
+    assert len(after) == 8
+    assert all(after[name] == mtime for name, mtime in finished_before.items())  # not re-run
+    for name, labels in interrupted.items():
+        resumed = np.load(out / name / "labels.npz")
+        assert len(resumed["label"]) == 150
+        n = len(labels["label"])
+        for key in labels:
+            np.testing.assert_array_equal(resumed[key][:n], labels[key])  # the labels given before the kill stay
+        events = [json.loads(line) for line in (out / name / "metrics.jsonl").read_text().splitlines()]
+        assert any(e["event"] == "resume" for e in events)
+        assert sorted(e["round"] for e in events if e["event"] == "round") == [0, 1, 2]
+    log = [json.loads(line) for line in (out / "cells.jsonl").read_text().splitlines()]
+    assert sum(r["status"] == "finished" for r in log) == 8
+
+    again = subprocess.run(command, env=child_env(), capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "8 finished before, 0 to run" in again.stdout
+    assert summaries(out) == after
+
+    assert main(["report", str(out)]) == 0
+    table = (out / "report" / "table1.md").read_text()
+    assert "| 0.5 | mr |" in table and "| 0.5 | oprl |" in table and "missing" not in table
+    assert (out / "report" / "figures" / "learning_curves_eps0.5.png").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_failed_cell_is_recorded_and_retried(tmp_path, capsys):
+    """A corrupt dataset fails that task's cell only; the report shows it failed; a re-run retries it."""
+    out = tmp_path / "sweep"
+    options = ["sweep", "--tasks", "dial-turn,hammer", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
+               *TINY, "--workers", "2", "--out", str(out)]
+    (out / "data").mkdir(parents=True)
+    corrupt = out / "data" / "hammer-scripted-q5-seed0-4ep.h5"
+    corrupt.write_bytes(b"not an HDF5 file")
+    assert main(options) == 1
+    error = json.loads((out / "hammer/mr/eps0.5/seed0" / ERROR_FILE).read_text())
+    assert "hammer-scripted-q5-seed0-4ep.h5" in error["error"] and error["cell"]["task"] == "hammer"
+    assert (out / "dial-turn/mr/eps0.5/seed0/summary.json").is_file()
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 0
+    report = capsys.readouterr().out
+    assert "| 0.5 | mr |" in report and "failed (1/1)" in report
+    assert "failed: " in report and "hammer/mr/eps0.5/seed0" in report
+
+    corrupt.unlink()
+    assert main(options) == 0
+    assert (out / "hammer/mr/eps0.5/seed0/summary.json").is_file()
+    assert not (out / "hammer/mr/eps0.5/seed0" / ERROR_FILE).exists()
+
+
+def _ray_available() -> str | None:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return "ray is not installed (pip install ray)"
+    probe = subprocess.run(["unshare", "-n", "sh", "-c", "ip link set lo up"], capture_output=True)
+    if probe.returncode != 0:
+        return "needs root and unshare to run Ray in a loopback-only network namespace"
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.skipif(_ray_available() is not None, reason=str(_ray_available()))
+def test_ray_backend_in_a_loopback_only_namespace(tmp_path):
+    """Ray probes public and cloud-metadata addresses when it starts: run it where only loopback exists."""
+    out = tmp_path / "sweep"
+    ray_tmp = tmp_path / "ray"  # Ray's sockets live here (short enough for a Unix socket path)
+    ray_tmp.mkdir()
+    inner = " ".join(map(_quote, sweep_command(out, "--backend", "ray", "--ray-temp-dir", str(ray_tmp))))
+    result = subprocess.run(["unshare", "-n", "sh", "-c", f"ip link set lo up && exec {inner}"], env=child_env(),
+                            capture_output=True, text=True, timeout=800)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "on Ray at 127.0.0.1" in result.stdout
+    assert len(summaries(out)) == 8
+    assert main(["report", str(out)]) == 0
+    assert "| 0.5 | oprl |" in (out / "report" / "table1.md").read_text()
+
+
+def _quote(text: str) -> str:
+    import shlex
+
+    return shlex.quote(text)
