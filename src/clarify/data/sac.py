@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -52,6 +52,8 @@ from clarify.nets.stacked import StackedMLP
 from clarify.runs import RunLock, load_torch, save_torch
 from clarify.tasks import TaskSpec, check_seed, get_task
 from clarify.tasks.envs import make_env
+
+TensorOrArray = TypeVar("TensorOrArray", torch.Tensor, np.ndarray)
 
 N_RUNS = 3
 """LiRE concatenates the replay buffers of three SAC seeds."""
@@ -225,8 +227,8 @@ class BatchedSAC:
             {"params": [self.log_alpha], "lr": settings.alpha_lr},
         ]
         self.optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999), fused=True)
-        self._target_params = list(self.critic_target.parameters())
-        self._online_params = list(self.critic.parameters())
+        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
+        self._online_params: list[torch.Tensor] = list(self.critic.parameters())
         self.num_updates = 0
 
     def _apply(self, mlp: StackedMLP, x: torch.Tensor) -> torch.Tensor:
@@ -309,7 +311,7 @@ def pack_rows(obs, actions, rewards, next_obs, not_done) -> torch.Tensor:
     return torch.cat([obs, actions, rewards.unsqueeze(-1), next_obs, not_done.unsqueeze(-1)], dim=-1)
 
 
-def unpack_rows(rows: torch.Tensor, obs_dim: int, act_dim: int) -> tuple[torch.Tensor, ...]:
+def unpack_rows(rows: TensorOrArray, obs_dim: int, act_dim: int) -> tuple[TensorOrArray, ...]:
     """(s, a, r, s', 1 - done) views of ``pack_rows`` rows."""
     D, A = obs_dim, act_dim
     return rows[..., :D], rows[..., D : D + A], rows[..., D + A], rows[..., D + A + 1 : 2 * D + A + 1], rows[..., -1]
@@ -337,11 +339,11 @@ def _env_rng_state(env) -> dict:
 
 
 def _set_env_rng_state(env, state: dict) -> None:
-    inner = getattr(env, "_env", None)
+    inner: Any = getattr(env, "_env", None)
     if "np_random" in state:
         env.np_random.bit_generator.state = state["np_random"]
     if "inner_np_random" in state:
-        rng = np.random.default_rng()
+        rng = np.random.default_rng(0)  # its state is replaced at once
         rng.bit_generator.state = state["inner_np_random"]
         inner._np_random = rng
     if "dmc_random" in state:
@@ -513,7 +515,7 @@ def generate_sac(
             for r, env in enumerate(envs):
                 extras["qpos"][r, t], extras["qvel"][r, t] = env.physics_state()
                 if "variation" in extras:
-                    extras["variation"][r, t] = env.variation
+                    extras["variation"][r, t] = getattr(env, "variation")
                 next_obs[r], rewards[r], terminated, truncated[r], info = env.step(actions[r])
                 if terminated:
                     raise RuntimeError(
