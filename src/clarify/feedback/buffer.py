@@ -53,7 +53,9 @@ class PreferenceBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         try:
-            arrays = {name: np.asarray(state[name]).astype(dtype, casting="same_kind") for name, dtype in FIELDS.items()}
+            # An empty list (the checkpoint of a run with a pending batch and no label yet) reads back as float64.
+            arrays = {name: np.asarray(state[name]).astype(dtype, casting="same_kind" if len(state[name]) else "unsafe")
+                      for name, dtype in FIELDS.items()}
         except (KeyError, TypeError, ValueError) as exc:
             raise ClarifyError(f"not a preference buffer state ({exc})") from None
         if len({len(a) for a in arrays.values()}) != 1 or any(a.ndim != 1 for a in arrays.values()):

@@ -58,7 +58,8 @@ def _error(status: int, message: str) -> JSONResponse:
 def _one_line(error: RequestValidationError) -> str:
     parts = []
     for item in error.errors():
-        where = ".".join(str(p) for p in item.get("loc", ()) if p not in ("body", "query"))
+        loc = tuple(item.get("loc", ()))
+        where = ".".join(str(p) for p in (loc[1:] if loc[:1] in (("body",), ("query",), ("path",)) else loc))
         parts.append(f"{where or 'body'}: {item.get('msg', 'invalid')}")
     return "; ".join(parts)
 

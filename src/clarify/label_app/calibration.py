@@ -104,13 +104,14 @@ def fit_preferences(diff: np.ndarray, chose_second: np.ndarray) -> dict[str, Any
     diff = np.asarray(diff, np.float64)
     y = np.asarray(chose_second, bool)
     correct = y == (diff > 0)
-    p = float(np.clip(1.0 - correct.mean(), 1e-3, 0.5))
-    loglik_mistake = float(np.sum(np.where(correct, np.log1p(-p), np.log(p))))
+    wrong = int((~correct).sum())
+    p = min(wrong / len(correct), 0.5)  # the MLE (a person worse than chance is still modelled as chance)
+    loglik_mistake = (len(correct) - wrong) * float(np.log1p(-p)) + (wrong * float(np.log(p)) if wrong else 0.0)
     betas = np.geomspace(1e-5, 1e2, 701)
     logits = betas[:, None] * np.where(y, diff, -diff)[None, :]
     loglik = -np.sum(np.logaddexp(0.0, -logits), axis=1)
     best = int(np.argmax(loglik))
-    return {"mistake_prob": float(1.0 - correct.mean()), "loglik_mistake": loglik_mistake,
+    return {"mistake_prob": p, "loglik_mistake": loglik_mistake,
             "rationality": float(betas[best]), "loglik_rationality": float(loglik[best])}
 
 
