@@ -24,7 +24,6 @@ from clarify.label_app.session import RunSession
 from clarify.label_app.store import LabelStore
 from clarify.label_app.videos import VideoCache
 from clarify.tasks import task_names
-
 from conftest import synthetic_dataset
 
 with warnings.catch_warnings():
@@ -158,7 +157,8 @@ def label_all(client, answers, labeler="ann"):
         if state["phase"] != "labelling":
             break
         if state["can_submit"]:
-            assert client.post("/api/submit", json={"labeler": labeler, "batch": state["batch"]["id"]}).status_code == 200
+            sent = client.post("/api/submit", json={"labeler": labeler, "batch": state["batch"]["id"]})
+            assert sent.status_code == 200
             continue
         pairs.append((state["query"]["start0"], state["query"]["start1"]))
         assert client.post("/api/answer", json=answer_body(state, answers.pop(0), labeler)).status_code == 200
@@ -345,7 +345,8 @@ def test_with_a_token_every_request_must_carry_it(served):
     assert state["query"]["left"].endswith(f"?token={token}")
     assert app.get(state["query"]["left"]).status_code == 200
     assert f"/app.js?token={token}" in app.get(f"/?token={token}").text
-    assert app.post("/api/answer", json=answer_body(state), headers={"Authorization": f"Bearer {token}"}).status_code == 200
+    good = app.post("/api/answer", json=answer_body(state), headers={"Authorization": f"Bearer {token}"})
+    assert good.status_code == 200
     assert len(rows(run_dir)) == 1
 
 
