@@ -222,3 +222,12 @@ def test_bf16_hidden_layers_stay_close_to_fp32():
     for key in ("critic", "actor", "alpha"):
         torch.testing.assert_close(b[key], a[key], rtol=3e-2, atol=3e-2)
         assert b[key].dtype == torch.float32
+
+
+def test_a_second_generation_of_the_same_file_is_refused(tmp_path):
+    from clarify.runs import RunLock
+
+    out = tmp_path / "d.h5"
+    with RunLock(out, directory=False), pytest.raises(ClarifyError, match="in use"):
+        sac.generate_sac_file("cheetah-run", out, steps=10, progress=False, settings=tiny("cheetah-run"))
+    assert not out.exists()
