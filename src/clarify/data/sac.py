@@ -401,8 +401,10 @@ class _Progress:
             text += " success " + "/".join(str(int(s)) for s in success)
         if self.bar is not None:
             self.bar.set_postfix_str(text, refresh=False)
-        elif self.enabled:
-            rate = (done - self.start_done) / max(time.perf_counter() - self.start, 1e-9)
+        elif self.enabled:  # the rate since the previous line (warm-up steps are far faster than the rest)
+            now = time.perf_counter()
+            rate = (done - self.start_done) / max(now - self.start, 1e-9)
+            self.start, self.start_done = now, done
             print(f"{self.desc}: {done:,}/{self.total:,} env steps, {rate:.1f} steps/s, {text}", flush=True)
 
     def close(self) -> None:
