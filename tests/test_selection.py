@@ -102,3 +102,54 @@ def test_disagreement_selector_takes_the_most_uncertain():
     )
     chosen = context.disagreement(result.queries)
     assert chosen.min() >= np.quantile(context.disagreement(context.buffer.queries), 0.8)
+
+
+def test_density_estimate_is_stable_under_one_extreme_distance():
+    """One far pair must not squeeze every other distance into the first bins (issue 9.5)."""
+    from clarify.selection.rejection import histogram_top
+
+    rng = np.random.default_rng(0)
+    labelled = rng.uniform(0, 1, 400)
+    is_clear = rng.random(400) < labelled
+    pool = rng.uniform(0, 1, 1000)
+    probe = np.linspace(0.05, 0.95, 10)
+
+    def acceptance(form, extra):
+        everything = np.concatenate([pool, labelled, extra])
+        density = estimate_clarity_density(labelled, is_clear, histogram_top(everything, form), 8)
+        return density.acceptance(probe), density
+
+    clean, _ = acceptance("robust", np.zeros(0))
+    robust, density = acceptance("robust", np.array([1000.0]))
+    np.testing.assert_allclose(robust, clean, atol=0.15)
+    assert density.edges[-2] < 2.0  # the histogram still spans the bulk; the outlier sits in the last bin
+    assert density.acceptance(np.array([1000.0]))[0] == density.acceptance(np.array([density.edges[-2]]))[0]
+    squashed, _ = acceptance("max", np.array([1000.0]))
+    assert np.ptp(squashed) == 0  # what the robust range avoids: every bulk distance in one bin
+
+
+def test_equal_answers_count_as_clear_in_the_density():
+    from clarify.feedback.labels import Label
+
+    context, _ = _context(lambda d: np.where(d > 0.3, Label.EQUAL, NO_COP))
+    selector = make_selector("rejection", SelectionConfig(candidates_per_query=20, n_bins=10))
+    density = selector.select(context, np.random.default_rng(3), 20).metrics["density"]
+    assert sum(density["clear_counts"]) == int((context.buffer.label == Label.EQUAL).sum())
+    assert density["mode"] == "paper"
+
+
+def test_after_accept_random_keeps_accepted_candidates_not_the_most_uncertain():
+    context, position = _context(lambda d: np.where(d > 0.3, SECOND, NO_COP))
+
+    def chosen_disagreement(after_accept):
+        config = SelectionConfig(candidates_per_query=20, n_bins=10, after_accept=after_accept)
+        result = make_selector("rejection", config).select(context, np.random.default_rng(3), 50)
+        d = np.abs(position[result.queries[:, 0]] - position[result.queries[:, 1]])
+        assert (d > 0.3).mean() > 0.8  # both keep to the accepted (clear) distances
+        return context.disagreement(result.queries).mean()
+
+    assert chosen_disagreement("disagreement") > chosen_disagreement("random") + 0.05
+    from clarify.errors import ClarifyError
+
+    with pytest.raises(ClarifyError, match="after_accept"):
+        SelectionConfig(after_accept="best")

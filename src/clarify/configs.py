@@ -211,7 +211,7 @@ class SelectionConfig:
     after_accept: Literal["disagreement", "random"] = "disagreement"
     """CLARIFY: the M kept from the accepted candidates: largest ensemble disagreement (paper), or a random M."""
     density_range: Literal["robust", "max"] = "robust"
-    """Histogram span: robust = [0, min(max, mean + 3 std)] with the tail in the last bin; max = [0, max distance]."""
+    """Histogram span: robust = [0, 99th percentile] with the tail in the last bin; max = [0, max distance]."""
 
     def __post_init__(self) -> None:
         _positive("selection", candidates_per_query=self.candidates_per_query, n_bins=self.n_bins)

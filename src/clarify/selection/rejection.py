@@ -6,9 +6,11 @@ rho = (rho_1 + rho_2) / 2. A fresh candidate at distance d is accepted with prob
 rho(d) / max rho, so accepted distances follow q = p · rho (p: the pool's own distance density).
 "Clear" here means answered: an "equal" answer (label 3) is an answer, only no_cop is a skip.
 
-The histogram spans [0, top]; with ``density_range="robust"`` top = min(max, mean + 3 std) of the
-distances involved (the authors' code drops distances beyond 3 std; we keep them in the last bin),
-so one far-away pair cannot squeeze every other distance into the first few bins.
+The histogram spans [0, top]; with ``density_range="robust"`` top is the 99th percentile of the
+distances involved, and the 1% beyond it share the last bin, so one far-away pair cannot squeeze
+every other distance into the first few bins. (The authors' code drops distances beyond mean +
+3 std; but one extreme distance inflates the std itself, by ~d_max / sqrt(n), so that bound is not
+robust to the very case it is meant for -- tests/test_selection.py.)
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ from clarify.feedback.labels import is_answered
 from clarify.feedback.queries import sample_queries
 from clarify.selection.base import top_by_disagreement
 from clarify.selection.types import SelectionContext, SelectionResult
+
+ROBUST_QUANTILE = 0.99
+"""density_range="robust": the histogram's upper edge is this quantile of the distances."""
 
 PSEUDO_COUNT = 1.0
 """Additive smoothing of the per-bin clear share, so rho_clr / rho_amb stays finite."""
@@ -94,13 +99,13 @@ def estimate_clarity_density(
 
 
 def histogram_top(distances: np.ndarray, form: str = "robust") -> float:
-    """The upper edge of the distance histogram: the largest distance, or (robust) min(max, mean + 3 std)."""
+    """The upper edge of the distance histogram: the largest distance, or (robust) its 99th percentile."""
     distances = np.asarray(distances, np.float64)
     if len(distances) == 0:
         return 0.0
     top = float(distances.max())
     if form == "robust":
-        top = min(top, float(distances.mean() + 3.0 * distances.std()))
+        top = float(np.quantile(distances, ROBUST_QUANTILE))
     elif form != "max":
         raise ValueError(f"histogram_top: form must be 'robust' or 'max', got {form!r}")
     return top
