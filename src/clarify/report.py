@@ -876,3 +876,71 @@ def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
             else:
                 plt.close(fig)
     return written
+
+
+def _embedding_records(events: list[dict]) -> list[dict]:
+    """Per-round embedding diagnostics (``clarify.embedding.diagnostics``), un-prefixed, in round order.
+
+    Read from ``round`` records' ``embedding_*`` fields (the pipeline's evaluation step) or from
+    separate ``embedding`` records (benchmarks/clarity_probe.py). Diagnostics of round r describe the
+    encoder trained after round r, which selected round r + 1's batch: that batch's clarity is attached.
+    """
+    batch = {e.get("round"): e.get("batch_clarity_ratio") for e in events if e.get("event") == "round"}
+    out = []
+    for e in events:
+        if e.get("event") == "embedding":
+            record = dict(e)
+        elif e.get("event") == "round" and any(k.startswith("embedding_") for k in e):
+            record = {k[len("embedding_"):]: v for k, v in e.items() if k.startswith("embedding_")}
+            record["round"] = e.get("round")
+        else:
+            continue
+        record["next_batch_clarity"] = batch.get((record.get("round") or 0) + 1)
+        out.append(record)
+    return sorted(out, key=lambda r: r.get("round", -1))
+
+
+def plot_embedding_diagnostics(run: RunDir | str | Path, plt=None) -> Path | None:
+    """Does embedding distance still predict clarity? Per round: the distance / true-gap Spearman and
+    clear AUC on held-out random pairs, and the clarity the selector's acceptance would get there
+    against the uniform rate and the selected batch's; for the last round with a density: the held-out
+    pairs' true clear share per distance bin against the share rho_clr the selector estimated.
+    Writes ``figures/embedding_diagnostics.png``; None when metrics.jsonl has no diagnostics."""
+    run = run if isinstance(run, RunDir) else RunDir(run)
+    records = _embedding_records(run.read_metrics())
+    if not records:
+        return None
+    plt = plt or _plt()
+    run.figures.mkdir(exist_ok=True)
+
+    def series(key: str) -> list[float]:
+        return [np.nan if r.get(key) is None else float(r[key]) for r in records]
+
+    rounds = [r.get("round", i) for i, r in enumerate(records)]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
+    ax[0].plot(rounds, series("spearman"), "o-", label="Spearman(distance, |R0-R1|)")
+    ax[0].plot(rounds, series("clear_auc"), "s-", label="clear AUC of distance")
+    ax[0].plot(rounds, series("accept_clarity"), "^--", label="clarity under the acceptance")
+    ax[0].plot(rounds, series("base_clarity"), ":", color="gray", label="uniform clarity")
+    ax[0].plot(rounds, series("next_batch_clarity"), "x-", color="k", label="clarity of the batch it selected")
+    ax[0].set(xlabel="round (encoder after it)", ylim=(0, 1.02), title="Held-out random pairs")
+    ax[0].legend(fontsize=7)
+    binned = [r for r in records if isinstance(r.get("bin_true_clear_share"), list)]
+    if binned:
+        last = binned[-1]
+        edges = np.asarray(last["bin_edges"][:-1], float)
+        width = edges[1] - edges[0] if len(edges) > 1 else 1.0
+        centres = edges + width / 2
+        true = [np.nan if s is None else s for s in last["bin_true_clear_share"]]
+        ax[1].plot(centres, true, "o-", label="true clear share (held-out)")
+        ax[1].plot(centres, last["bin_estimated_clear_share"], "s--", label="rho_clr estimated from labels")
+        ax[1].plot(centres, last["bin_acceptance"], ":", color="k", label="acceptance rho / max rho")
+        twin = ax[1].twinx()
+        twin.bar(edges, last["bin_count"], width=width, align="edge", alpha=0.15, color="gray")
+        twin.set_ylabel("held-out pairs")
+        ax[1].set(xlabel="embedding distance", ylim=(0, 1.02), title=f"Round {last.get('round', '?')}: per bin")
+        ax[1].legend(fontsize=7)
+    else:
+        ax[1].set_axis_off()
+    fig.tight_layout()
+    return _save(fig, run.figures / "embedding_diagnostics.png", plt)
