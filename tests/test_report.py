@@ -135,3 +135,14 @@ def test_report_refuses_a_folder_without_runs(tmp_path):
         collect_runs(tmp_path / "empty")
     with pytest.raises(ClarifyError, match="not a directory"):
         collect_runs(tmp_path / "nope")
+
+
+def test_a_finished_run_without_a_value_is_not_a_zero(tmp_path):
+    run = fake_run(tmp_path / "r0", method="mr", score=0.0)
+    summary = json.loads((run / "summary.json").read_text())
+    summary["policy"]["last5_mean"] = None  # a run that trained no policy (iql.num_updates=0)
+    (run / "summary.json").write_text(json.dumps(summary))
+    fake_run(tmp_path / "r1", method="oprl", score=0.0)
+    table = write_report(tmp_path).tables[0].markdown()
+    assert row(table, "mr") == ["n/a (1 finished without a value)"]
+    assert row(table, "oprl") == ["0.00"]  # the only value: nothing to rank it against

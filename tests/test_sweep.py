@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -216,14 +217,24 @@ def _ray_available() -> str | None:
 def test_ray_backend_in_a_loopback_only_namespace(tmp_path):
     """Ray probes public and cloud-metadata addresses when it starts: run it where only loopback exists."""
     out = tmp_path / "sweep"
-    ray_tmp = tmp_path / "ray"  # Ray's sockets live here (short enough for a Unix socket path)
+    ray_tmp = tmp_path / "ray"
     ray_tmp.mkdir()
-    inner = " ".join(map(_quote, sweep_command(out, "--backend", "ray", "--ray-temp-dir", str(ray_tmp))))
-    result = subprocess.run(["unshare", "-n", "sh", "-c", f"ip link set lo up && exec {inner}"], env=child_env(),
-                            capture_output=True, text=True, timeout=800)
+    # Ray's Unix sockets live in its temp dir and their paths may not exceed 107 bytes: reach the test's
+    # folder through a short symlink.
+    link = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp")) / "t"
+    link.symlink_to(ray_tmp)
+    inner = " ".join(map(_quote, sweep_command(out, "--backend", "ray", "--ray-temp-dir", str(link))))
+    env = child_env() | {"HOME": str(tmp_path)}  # Ray writes ~/.ray/auth_token: keep it in the test's folder
+    try:
+        result = subprocess.run(["unshare", "-n", "sh", "-c", f"ip link set lo up && exec {inner}"], env=env,
+                                capture_output=True, text=True, timeout=800)
+    finally:
+        link.unlink()
+        link.parent.rmdir()
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "on Ray at 127.0.0.1" in result.stdout
     assert len(summaries(out)) == 8
+    assert any(ray_tmp.glob("session_*"))  # Ray kept its files in the test's folder
     assert main(["report", str(out)]) == 0
     assert "| 0.5 | oprl |" in (out / "report" / "table1.md").read_text()
 

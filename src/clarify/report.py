@@ -450,6 +450,8 @@ class CellStats:
     unfinished: int
     datasets: int
     """Distinct dataset digests among the finished runs (> 1: the cell pools different data)."""
+    no_value: int = 0
+    """Finished runs without this value (e.g. a policy that was never evaluated)."""
 
     @property
     def mean(self) -> float | None:
@@ -469,6 +471,8 @@ class CellStats:
 
     def text(self, digits: int, asked: int, suffix: str = "") -> str:
         if not self.values:
+            if self.no_value:
+                return f"n/a ({self.no_value} finished without a value)"
             if self.failed:
                 return f"failed ({self.failed}/{max(asked, self.seeds)})"
             if self.unfinished:
@@ -502,6 +506,7 @@ def _stats(records: list[RunRecord], key: str) -> CellStats:
         values=values, seeds=len(chosen), failed=sum(r.status == "failed" for r in chosen),
         unfinished=sum(r.status == "unfinished" for r in chosen),
         datasets=len({r.dataset_sha256 for r in chosen if r.status == "finished" and r.dataset_sha256}),
+        no_value=sum(r.status == "finished" and r.value(key) is None for r in chosen),
     )
 
 
@@ -579,8 +584,7 @@ def _grid_table(
     include_queryless: bool = True, methods: Iterable[str] | None = None, suffix: str = "",
 ) -> Table | None:
     """Rows (skip rate, method variant) x columns tasks, as the paper's Tables 1 and 3."""
-    tasks = list(dict.fromkeys(_task_order(r.task) for r in records))
-    tasks = [t for _, t in sorted(tasks)]
+    tasks = [t for _, t in sorted({_task_order(r.task) for r in records})]
     chosen = [r for r in records if methods is None or r.method in methods]
     queryless = {m for m in {r.method for r in chosen} if not _asks_queries(m, records)}
     asking = [r for r in chosen if r.method not in queryless]
@@ -588,8 +592,8 @@ def _grid_table(
     blocks: list[tuple[float | None, list[RunRecord]]] = []
     if include_queryless and queryless:
         blocks.append((None, [r for r in chosen if r.method in queryless]))
-    for skip in sorted({r.skip_rate for r in asking}):
-        blocks.append((skip, [r for r in asking if r.skip_rate == skip and r.budget == budgets[r.task]]))
+    for eps in sorted({r.skip_rate for r in asking}):
+        blocks.append((eps, [r for r in asking if r.skip_rate == eps and r.budget == budgets[r.task]]))
     if not any(group for _, group in blocks):
         return None
     header = ["Skip rate", "Algorithm", *tasks]
@@ -614,7 +618,7 @@ def _grid_table(
                                  "paper_mean": reference[0] if reference else None,
                                  "paper_std": reference[1] if reference else None})
         for t in tasks:
-            means = {mv: cells[(mv, t)].mean for mv in row_keys if cells[(mv, t)].mean is not None}
+            means = {mv: m for mv in row_keys if (m := cells[(mv, t)].mean) is not None}
             marked = _mark({mv: texts[(mv, t)] for mv in means}, means) if skip is not None else {}
             for mv in means:
                 texts[(mv, t)] = marked.get(mv, texts[(mv, t)])
@@ -633,6 +637,9 @@ def _grid_table(
     off = [f"{t} {b} (paper {_paper_budget(t)})" for t, b in budgets.items() if b is not None and b != _paper_budget(t)]
     if off:
         notes.append("Feedback budgets: " + ", ".join(off) + ".")
+    elsewhere = sum(r.budget != budgets[r.task] for r in asking)
+    if elsewhere:
+        notes.append(f"Not in this table: {elsewhere} run(s) at other budgets (Table 2 compares budgets).")
     return Table(name, title, header, rows, csv_rows, notes)
 
 
@@ -716,7 +723,7 @@ def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool
     asked = max(c.seeds for c in cells.values())
     texts = {k: c.text(2, asked) + c.note(asked) for k, c in cells.items()}
     for t in tasks:
-        means = {v: cells[(v, t)].mean for v in values if cells[(v, t)].mean is not None}
+        means = {v: m for v in values if (m := cells[(v, t)].mean) is not None}
         for v, text in _mark({v: texts[(v, t)] for v in means}, means).items():
             texts[(v, t)] = text
     rows, csv_rows = [], []
@@ -807,12 +814,16 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     files: list[Path] = []
     for table in tables:
         if table.csv_rows:
-            files.append(atomic_write(out / f"{table.name}.md", lambda tmp, t=table: tmp.write_text(t.markdown())))
-            files.append(atomic_write(out / f"{table.name}.csv", lambda tmp, t=table: tmp.write_text(t.csv())))
+            files.append(_write_text(out / f"{table.name}.md", table.markdown()))
+            files.append(_write_text(out / f"{table.name}.csv", table.csv()))
     report = Report(tables, files)
-    files.append(atomic_write(out / "report.md", lambda tmp: tmp.write_text(report.markdown)))
+    files.append(_write_text(out / "report.md", report.markdown))
     files += plot_sweep(records, out / "figures")
     return report
+
+
+def _write_text(path: Path, text: str) -> Path:
+    return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def _curves(records: list[RunRecord]) -> dict[str, list[tuple[list, list]]]:

@@ -12,7 +12,7 @@ anything is written, so a bad grid fails in one line and leaves nothing behind. 
 - a cell whose ``summary.json`` exists is skipped; an interrupted one is resumed by the pipeline
   from its last checkpoint; a failed one gets ``error.json`` (its error and traceback) and does not
   stop the others (a later call retries it);
-- ``cells.jsonl`` logs every start, finish and failure (the sweep's history; a report does not
+- ``cells.jsonl`` logs when each cell is submitted, finishes or fails (the sweep's history; a report does not
   need it: the run directories hold the results).
 
 Layout::
@@ -297,7 +297,10 @@ def _with_paths(cells: list[Cell]) -> list[Cell]:
         return any(len({get(c) for c in cells if c.task == task}) > 1 for task in {c.task for c in cells})
 
     all_keys = sorted({k for c in cells for k, _ in c.overrides})
-    varying_keys = [k for k in all_keys if varies(lambda c, k=k: dict(c.overrides).get(k))]
+    def override(key: str) -> Callable[[Cell], Any]:
+        return lambda cell: dict(cell.overrides).get(key)
+
+    varying_keys = [k for k in all_keys if varies(override(k))]
     short = {k: k.rsplit(".", 1)[-1] for k in varying_keys}
     if len(set(short.values())) < len(short):
         short = {k: k for k in varying_keys}
@@ -343,7 +346,7 @@ PAPER_SEEDS = [0, 1, 2, 3, 4, 5]
 """The paper runs 6 seeds (Section 5.1, Appendix C)."""
 TABLE1_METHODS = ["iql-gt", "mr", "oprl", "pt", "oppo", "lire", "clarify"]
 TABLE3_METHODS = ["clarify", "mr", "oprl", "pt"]
-TABLE2_BUDGETS = [100, 500, 1000, 2000]
+TABLE2_BUDGETS: list[int | None] = [100, 500, 1000, 2000]
 ABLATION_TASKS = ["dial-turn", "sweep-into"]
 
 
@@ -704,6 +707,7 @@ class LocalBackend:
     """A spawn-context process pool; each worker runs ``cores // workers`` torch threads."""
 
     name = "local"
+    address: str | None = None
 
     def __init__(self, workers: int | None = None):
         import concurrent.futures as cf
@@ -774,7 +778,7 @@ class RayBackend:
         else:
             options["num_cpus"] = workers or available_cores()
             if temp_dir:
-                options["_temp_dir"] = str(Path(temp_dir).resolve())
+                options["_temp_dir"] = os.path.abspath(temp_dir)  # not resolved: a short symlink stays short
         try:
             context = ray.init(**options)
         except Exception as error:  # noqa: BLE001 - a cluster that cannot be reached is a user error
@@ -994,7 +998,7 @@ def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: l
         handle = engine.submit_cell(cell.to_dict(), str(root), cell.config().device)
         in_flight[handle] = ("cell", cell)
         started[cell.path] = time.time()
-        _log_cell(root, cell=cell.path, status="started")
+        _log_cell(root, cell=cell.path, status="submitted")
 
     def fail(cell: Cell, message: str, recorded: bool = False) -> None:
         failed[cell.path] = message
