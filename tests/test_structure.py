@@ -6,7 +6,7 @@ from pathlib import Path
 import clarify
 
 PACKAGE = Path(clarify.__file__).parent
-FOUNDATION = {"errors", "configs", "seeds", "nets", "runs"}
+FOUNDATION = {"errors", "configs", "seeds", "nets", "runs", "paper_results"}
 """Rooms anything may import: they import nothing of ours but each other's errors."""
 BELOW = {
     "errors": set(),
@@ -23,7 +23,9 @@ BELOW = {
     "policy": {"tasks", "data", "feedback"},
     "methods": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy"},
     "pipeline": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods"},
-    "report": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
+    "report": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline",
+               "sweep"},
+    "sweep": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
 }
 """What each room may import besides the foundation (rooms not listed, such as cli and demo, may import anything)."""
 
