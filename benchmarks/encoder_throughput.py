@@ -46,9 +46,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from clarify.configs import EncoderConfig, resolve
 from clarify.data.dataset import OfflineDataset
 from clarify.data.segments import SegmentIndex
-from clarify.configs import resolve
 from clarify.embedding.encoder import EncoderDecoder
 from clarify.embedding.losses import (
     ambiguity_loss,
@@ -97,6 +97,7 @@ class ConventionalEncoderDecoder(nn.Module):
         self.enc_blocks = nn.ModuleList(ConventionalBlock(config) for _ in range(config.n_layers))
         self.enc_ln = nn.LayerNorm(width)
         self.enc_out = nn.Linear(width, config.embedding_dim)
+        self.on_sphere = config.norm_form == "sphere"
         self.dec_z = nn.Linear(config.embedding_dim, width)
         self.dec_state = nn.Linear(obs_dim, width)
         self.dec_time = nn.Embedding(config.max_timestep, width)
@@ -111,7 +112,8 @@ class ConventionalEncoderDecoder(nn.Module):
         x = self.enc_drop(self.enc_token(torch.cat([states, actions], -1)) + self.enc_time(timesteps))
         for block in self.enc_blocks:
             x = block(x)
-        return self.enc_out(self.enc_ln(x).mean(dim=1))
+        z = self.enc_out(self.enc_ln(x).mean(dim=1))
+        return nn.functional.normalize(z.float(), dim=-1, eps=1e-6) if self.on_sphere else z
 
     def decode(self, z, states, timesteps):
         x = torch.cat([self.dec_z(z).unsqueeze(1), self.dec_state(states) + self.dec_time(timesteps)], dim=1)

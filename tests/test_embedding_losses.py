@@ -96,6 +96,7 @@ def test_norm_loss_forms():
     z = t([[3.0, 4.0], [0.0, 0.0]])
     assert norm_loss(z).item() == pytest.approx(((5 - 1) ** 2 + (0 - 1) ** 2) / 2)
     assert norm_loss(z, form="max").item() == pytest.approx((5 + 1) / 2)
+    assert norm_loss(z, form="sphere").item() == 0.0  # the encoder projects onto the sphere instead
     norm_loss(z).backward()
     assert torch.isfinite(z.grad).all()
     with pytest.raises(ValueError):

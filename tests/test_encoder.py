@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from clarify.configs import EncoderConfig, resolve
 from clarify.data.dataset import OfflineDataset
 from clarify.data.segments import SegmentIndex
-from clarify.configs import EncoderConfig, resolve
 from clarify.embedding import EncoderDecoder, EncoderTrainer
 from clarify.embedding.encoder import dropout_multiplier
 from clarify.errors import ClarifyError
@@ -334,3 +334,99 @@ def test_bf16_autocast_trains_and_embeds_in_fp32(problem):
     z = trainer.embed(starts)
     assert z.dtype == np.float32
     np.testing.assert_allclose(z, trainer.embed(starts, batch=1), atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------
+# issue 9 / 13: the norm constraint, L_quad's pairs, the equal label, the switches
+
+
+def test_default_norm_constraint_keeps_mean_norm_near_one(problem):
+    """Section 4.3: ||z|| close to 1. The run's default form must hold it on a smoke-sized run
+    (the squared penalty at lambda_norm = 0.1 lets ||z|| drift to 3-10 here)."""
+    dataset, segments, buffer = problem
+    trainer = EncoderTrainer(dataset.view(), segments, small_config(lr=1e-3), seed=0)
+    trainer.train(buffer, 60)
+    last = trainer.train(buffer, 10)
+    norms = np.linalg.norm(trainer.embed(segments.starts[:200]), axis=1)
+    assert 0.5 <= last["z_norm"] <= 2.0 and 0.5 <= norms.mean() <= 2.0, (last["z_norm"], norms.mean())
+
+
+@pytest.mark.parametrize("form", ["squared", "max", "sphere"])
+def test_norm_forms(problem, form):
+    dataset, segments, buffer = problem
+    trainer = EncoderTrainer(dataset.view(), segments, small_config(lr=1e-3, norm_form=form), seed=0)
+    losses = trainer.train(buffer, 3)
+    norms = np.linalg.norm(trainer.embed(segments.starts[:50]), axis=1)
+    if form == "sphere":
+        np.testing.assert_allclose(norms, 1.0, atol=1e-5)
+        assert losses["norm"] == 0.0
+    else:
+        assert np.ptp(norms) > 1e-3 and losses["norm"] > 0
+    with pytest.raises(ClarifyError, match="norm_form"):
+        small_config(norm_form="cube")
+
+
+def _one_query_buffer(segments, label):
+    buffer = PreferenceBuffer()
+    buffer.add(np.array([[segments.starts[0], segments.starts[5]]]), np.array([label]), 0)
+    return buffer
+
+
+def test_quadrilateral_loss_never_pairs_a_query_with_itself(problem):
+    """A batch drawn with replacement from ONE clear query holds it many times; every (i, j) pair of
+    those copies is the query with itself, so L_quad must have no term at all (issue 9.6)."""
+    dataset, segments, _ = problem
+    trainer = EncoderTrainer(dataset.view(), segments, small_config(), seed=0)
+    assert trainer.train(_one_query_buffer(segments, 1), 2)["quad"] == 0.0
+    # The same query stored twice, once in the other order, is still the same query.
+    twice = PreferenceBuffer()
+    twice.add(np.array([[segments.starts[0], segments.starts[5]], [segments.starts[5], segments.starts[0]]]),
+              np.array([1, 0]), 0)
+    assert trainer.train(twice, 2)["quad"] == 0.0
+    # Two different clear queries do form quadrilaterals.
+    two = PreferenceBuffer()
+    two.add(np.array([[segments.starts[0], segments.starts[5]], [segments.starts[9], segments.starts[14]]]),
+            np.array([1, 0]), 0)
+    assert trainer.train(two, 2)["quad"] != 0.0
+
+
+def test_equal_answers_are_pulled_together_like_no_cop(problem):
+    """L_amb: "clearly distinguished" is p in {0, 1}; an equal answer (label 3) says the two perform
+    alike, so it sits on the ambiguous side, exactly like no_cop, and forms no quadrilateral."""
+    from clarify.feedback.labels import Label
+
+    dataset, segments, _ = problem
+    config = small_config(dropout=0.0)
+
+    def losses(label):
+        return EncoderTrainer(dataset.view(), segments, config, seed=0).train(_one_query_buffer(segments, label), 1)
+
+    equal, no_cop, clear = losses(Label.EQUAL), losses(Label.NO_COP), losses(Label.SECOND)
+    assert equal["amb"] == pytest.approx(no_cop["amb"]) and equal["amb"] > 0
+    assert clear["amb"] == pytest.approx(-equal["amb"])
+    assert equal["quad"] == 0.0
+
+
+def test_state_tokens_ignore_the_actions():
+    generator = torch.Generator().manual_seed(0)
+    states, actions, timesteps = random_segment(generator, 3)
+    for tokens, should_change in (("states", False), ("state_action", True)):
+        model = EncoderDecoder(OBS_DIM, ACT_DIM, small_config(tokens=tokens), torch.Generator().manual_seed(1)).eval()
+        with torch.no_grad():
+            z = model.encode(states, actions, timesteps)
+            z_other = model.encode(states, -actions, timesteps)
+        assert (not torch.allclose(z, z_other)) == should_change, tokens
+
+
+def test_lr_warmup_is_linear_in_the_trainers_steps(problem):
+    dataset, segments, buffer = problem
+    trainer = EncoderTrainer(dataset.view(), segments, small_config(lr=1e-3, lr_warmup_steps=10), seed=0)
+    trainer.train(buffer, 1)
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    trainer.train(buffer, 4)
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(5e-4)
+    trainer.train(buffer, 10)
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    plain = EncoderTrainer(dataset.view(), segments, small_config(lr=1e-3), seed=0)
+    plain.train(buffer, 1)
+    assert plain.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)

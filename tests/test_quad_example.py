@@ -53,3 +53,11 @@ def test_same_seed_same_embedding(tmp_path):
     b = run_quad_example(tmp_path / "b", seed=3, steps=50, figure=False)
     assert (tmp_path / "a" / "quad_example.json").read_text() == (tmp_path / "b" / "quad_example.json").read_text()
     assert a["spearman_value_pc1"] == b["spearman_value_pc1"]
+
+
+def test_sphere_form_holds_unit_norm_and_orders_points(tmp_path):
+    summary = run_quad_example(tmp_path, seed=0, steps=600, norm_form="sphere", figure=False)
+    assert summary["mean_norm"] == pytest.approx(1.0, abs=1e-5) and summary["max_norm"] < 1.0 + 1e-5
+    assert summary["spearman_value_pc1"] > 0.75  # an arc of the unit circle: PC1 orders it less linearly
+    squared = run_quad_example(tmp_path / "sq", seed=0, steps=600, figure=False)
+    assert squared["mean_norm"] > 3.0  # what the sphere avoids: lambda_norm = 0.1 lets ||z|| drift far from 1

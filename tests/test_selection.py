@@ -1,12 +1,11 @@
 import numpy as np
 import pytest
 
-from clarify.data import SegmentIndex
-from clarify.feedback import NO_COP, PreferenceBuffer, SECOND
 from clarify.configs import SelectionConfig
+from clarify.data import SegmentIndex
+from clarify.feedback import NO_COP, SECOND, PreferenceBuffer
 from clarify.selection import SelectionContext, make_selector
 from clarify.selection.rejection import estimate_clarity_density
-
 from conftest import synthetic_dataset
 
 

@@ -166,8 +166,8 @@ class EncoderConfig:
     """Added to the dataset state std before dividing (as in the reference IQL)."""
     bf16: Literal["off", "on", "auto"] = "off"
     """CPU bf16 autocast for matmuls: off, on, or auto (on CPUs with AMX-BF16 or AVX512-BF16); ignored on CUDA."""
-    norm_form: NormForm = "squared"
-    """L_norm: squared (mean (||z||-1)^2), max (the paper's literal mean max(||z||, 1)), sphere (z/||z||, no loss)."""
+    norm_form: NormForm = "sphere"
+    """||z|| near 1 (Sec. 4.3): sphere (z/||z||, docs/fidelity.md), squared (mean (||z||-1)^2), max (paper's literal)."""
     tokens: Literal["state_action", "states"] = "state_action"
     """Encoder tokens: (s, a) pairs, or states only (HIM's BDT; z then cannot copy the actions it must decode)."""
     lr_warmup_steps: int = 0
@@ -208,8 +208,8 @@ class SelectionConfig:
     """Candidate pool size as a multiple of the query batch M (pool = M x this)."""
     n_bins: int = 32
     """n_bin: histogram bins over embedding distance for CLARIFY's rejection sampling (Section 4.3)."""
-    after_accept: Literal["disagreement", "random"] = "disagreement"
-    """CLARIFY: the M kept from the accepted candidates: largest ensemble disagreement (paper), or a random M."""
+    after_accept: Literal["disagreement", "random"] = "random"
+    """CLARIFY: which M of the accepted to ask: a random M (docs/clarity.md), or the largest disagreement (paper)."""
     density_range: Literal["robust", "max"] = "robust"
     """Histogram span: robust = [0, 99th percentile] with the tail in the last bin; max = [0, max distance]."""
 
@@ -286,6 +286,179 @@ class IQLConfig:
 
 
 @dataclass
+class PTConfig:
+    """Preference Transformer settings; defaults are the CLARIFY paper's appendix table (PT row) where it
+    gives one, otherwise the PT paper's README command (BASELINES.md 1.5)."""
+
+    embed_dim: int = 256
+    """Transformer width D (paper table: embedding dimension 256)."""
+    n_layers: int = 1
+    """Causal transformer blocks (paper table: 1)."""
+    n_heads: int = 4
+    """Attention heads per block (paper table: 4)."""
+    ffn_multiplier: int = 4
+    """Feed-forward width as a multiple of embed_dim (GPT-2's 4)."""
+    attention_dim: int = 256
+    """Query/key width of the preference-attention layer (PT: 256)."""
+    dropout: float = 0.1
+    """Dropout on token embeddings, attention probabilities and residual branches (paper table: 0.1)."""
+    activation: Literal["relu", "gelu"] = "relu"
+    """Feed-forward activation (PT overrides GPT-2's GELU with ReLU; BASELINES.md pitfall 6)."""
+    lr: float = 3e-4
+    """AdamW learning rate, constant (PT's warmup-cosine ran between 1e-4 and a 1e-3 peak; pitfall 9)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (PT: 1e-4)."""
+    batch_size: int = 256
+    """Labelled queries per gradient step (PT: 256)."""
+    epochs: int = 50
+    """Passes over every usable label after each round (as n_reward of the MLP ensemble, Table 9). At M = 50
+    labels per round this is 50 steps after round 1 and 200 after round 20 (1000 labels, batch 256)."""
+    max_segment_length: int = 1000
+    """Size of the timestep table (timesteps count from a segment's start); longer segments are rejected."""
+    state_norm_eps: float = 1e-3
+    """Added to the dataset state std before dividing."""
+    relabel_batch: int = 1024
+    """Windows per forward pass when relabelling (memory only; results do not depend on it)."""
+    bf16: Literal["off", "on", "auto"] = "off"
+    """CPU bf16 autocast for matmuls: "off", "on", or "auto" (on CPUs with AMX-BF16 or AVX512-BF16). Weights,
+    optimizer, losses and the residual stream stay fp32; predictions and relabelling always run in fp32."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "embed_dim",
+            "n_layers",
+            "n_heads",
+            "ffn_multiplier",
+            "attention_dim",
+            "batch_size",
+            "max_segment_length",
+            "relabel_batch",
+        ):
+            if getattr(self, name) < 1:
+                raise ClarifyError(f"pt.{name} must be >= 1, got {getattr(self, name)}")
+        if self.embed_dim % self.n_heads:
+            raise ClarifyError(f"pt.embed_dim {self.embed_dim} is not divisible by pt.n_heads {self.n_heads}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ClarifyError(f"pt.dropout must be in [0, 1), got {self.dropout}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ClarifyError(f"pt.lr must be > 0, got {self.lr}")
+        if not self.weight_decay >= 0:
+            raise ClarifyError(f"pt.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.epochs < 0:
+            raise ClarifyError(f"pt.epochs must be >= 0, got {self.epochs}")
+        if self.activation not in ("relu", "gelu"):
+            raise ClarifyError(f"pt.activation must be 'relu' or 'gelu', got {self.activation!r}")
+        if self.bf16 not in ("off", "on", "auto"):
+            raise ClarifyError(f"pt.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+        if not self.state_norm_eps > 0:
+            raise ClarifyError(f"pt.state_norm_eps must be > 0, got {self.state_norm_eps}")
+
+
+@dataclass
+class OPPOConfig:
+    """OPPO settings; defaults are the CLARIFY paper's appendix table (OPPO row) where it gives one,
+    otherwise OPPO's code (BASELINES.md 2.2-2.5)."""
+
+    embedding_dim: int = 16
+    """Dimension of z and z* (paper table: embedding dimension 16; OPPO's human-label variant)."""
+    hidden_dim: int = 128
+    """Transformer width of encoder and policy (OPPO's code: 128; the paper's table does not list it)."""
+    n_layers: int = 4
+    """Blocks in the encoder, and again in the policy (paper table: 4)."""
+    n_heads: int = 4
+    """Attention heads per block (paper table: 4)."""
+    ffn_multiplier: int = 4
+    """Feed-forward width as a multiple of hidden_dim (OPPO's 512 = 4 x 128)."""
+    context_length: tyro.conf.Suppress[int] = 50
+    """K: steps of a reconstruction segment and of the policy's context at evaluation (paper table: 50);
+    always the run's segment_length (set by ``resolve``)."""
+    max_timestep: int = 1000
+    """Size of the absolute-timestep table; datasets with longer episodes are rejected."""
+    dropout: float = 0.1
+    """Dropout on token embeddings, attention probabilities and residual branches (paper table: 0.1)."""
+    activation: Literal["relu", "gelu"] = "relu"
+    """Feed-forward activation (paper table: ReLU)."""
+    lr: float = 1e-4
+    """AdamW learning rate of encoder and policy (paper table: 1e-4)."""
+    z_star_lr: float = 1e-3
+    """AdamW learning rate of z* (paper table: 1e-3)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay of encoder, policy and z* (paper table: 1e-4; OPPO decays z* too)."""
+    grad_clip: float = 0.25
+    """Max gradient norm, applied to the encoder and to the policy separately (paper table: 0.25)."""
+    warmup_steps: int = 10000
+    """Linear warmup of the policy's learning rate over this many updates (OPPO's only schedule)."""
+    alpha: float = 0.5
+    """Weight of L_pref in the encoder/policy loss (paper table: alpha 0.5; OPPO's pref_loss_ratio)."""
+    beta: float = 0.1
+    """Weight of L_norm (paper table: beta 0.1; OPPO's phi_norm_loss_ratio)."""
+    margin: float = 1.0
+    """Triplet loss margin (paper table: 1)."""
+    z_star_init_std: float = 1.0
+    """z* is initialised N(0, std^2) (OPPO's human-label variant: 1; the scripted one uses 2)."""
+    batch_size: int = 256
+    """Labelled pairs per update, drawn with replacement from the run's clear answers (paper table: 256)."""
+    recon_batch_size: int = 256
+    """Random dataset segments of K steps per update for L_rec (as the encoder's recon batch)."""
+    num_updates: int = 100000
+    """Updates in all (OPPO: 100 iterations x 1000 steps)."""
+    eval_every: int = 5000
+    """Evaluate (and checkpoint) every this many updates and after the last (the paper's IQL protocol)."""
+    state_norm_eps: float = 1e-3
+    """Added to the dataset state std before dividing."""
+    bf16: Literal["off", "on", "auto"] = "off"
+    """CPU bf16 autocast for matmuls in training: "off", "on", or "auto" (CPUs with AMX-BF16 or AVX512-BF16).
+    Weights, optimizers, losses and the residual stream stay fp32; evaluation runs in fp32."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "embedding_dim",
+            "hidden_dim",
+            "n_layers",
+            "n_heads",
+            "ffn_multiplier",
+            "context_length",
+            "max_timestep",
+            "batch_size",
+            "recon_batch_size",
+            "num_updates",
+            "eval_every",
+        ):
+            if getattr(self, name) < 1:
+                raise ClarifyError(f"oppo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidden_dim % self.n_heads:
+            raise ClarifyError(f"oppo.hidden_dim {self.hidden_dim} is not divisible by oppo.n_heads {self.n_heads}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ClarifyError(f"oppo.dropout must be in [0, 1), got {self.dropout}")
+        for name in ("lr", "z_star_lr", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ClarifyError(f"oppo.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("weight_decay", "alpha", "beta", "margin", "z_star_init_std", "warmup_steps"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ClarifyError(f"oppo.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.state_norm_eps > 0:
+            raise ClarifyError(f"oppo.state_norm_eps must be > 0, got {self.state_norm_eps}")
+        if self.activation not in ("relu", "gelu"):
+            raise ClarifyError(f"oppo.activation must be 'relu' or 'gelu', got {self.activation!r}")
+        if self.bf16 not in ("off", "on", "auto"):
+            raise ClarifyError(f"oppo.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+
+
+@dataclass
+class ListwiseConfig:
+    """LiRE's listwise feedback settings; defaults are the CLARIFY paper's (Table 10)."""
+
+    comparisons_per_list: int = 100
+    """Q: the comparisons one ranked list may use before a new list starts (Q = 1 is pairwise MR)."""
+    use_equal_pairs: bool = False
+    """Also train on the pairs inside one group as "equal" (0.5/0.5) targets, as LiRE does."""
+
+    def __post_init__(self) -> None:
+        if self.comparisons_per_list < 1:
+            raise ClarifyError(f"comparisons per list must be >= 1, got {self.comparisons_per_list}")
+
+
+@dataclass
 class RunConfig:
     """Everything that determines one run."""
 
@@ -312,6 +485,9 @@ class RunConfig:
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     iql: IQLConfig = field(default_factory=IQLConfig)
+    pt: PTConfig = field(default_factory=PTConfig)
+    listwise: ListwiseConfig = field(default_factory=ListwiseConfig)
+    oppo: OPPOConfig = field(default_factory=OPPOConfig)
 
     def __post_init__(self) -> None:
         _require(0 <= self.seed < SEED_LIMIT, f"seed must be in [0, 2**32), got {self.seed}")
@@ -336,6 +512,9 @@ PROFILES: dict[str, dict[str, Any]] = {
             "n_init_steps": 400, "n_emb_steps": 40, "bf16": "auto",
         },
         "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10, "matmul_precision": "auto"},
+        "pt": {"embed_dim": 64, "attention_dim": 64, "batch_size": 64, "epochs": 20, "bf16": "auto"},
+        "oppo": {"hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 64, "recon_batch_size": 64,
+                 "num_updates": 20000, "eval_every": 5000, "warmup_steps": 2000, "bf16": "auto"},
     },
     # Seconds, for tests.
     "smoke": {
@@ -347,7 +526,10 @@ PROFILES: dict[str, dict[str, Any]] = {
             "hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
             "n_init_steps": 10, "n_emb_steps": 5,
         },
-        "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32},
+        "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32, "log_every": 50},
+        "pt": {"embed_dim": 32, "attention_dim": 32, "n_heads": 2, "batch_size": 32, "epochs": 2},
+        "oppo": {"hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
+                 "num_updates": 200, "eval_every": 100, "warmup_steps": 10},
     },
 }
 ProfileName = Literal["paper", "fast", "smoke"]
@@ -378,8 +560,12 @@ def apply_overrides(config: Any, overrides: dict[str, Any], where: str) -> Any:
 
 
 def with_segment_length(config: RunConfig) -> RunConfig:
-    """The encoder's context is the segment: one length, set in one place."""
-    return dataclasses.replace(config, encoder=dataclasses.replace(config.encoder, segment_length=config.segment_length))
+    """The encoder's and OPPO's context is the segment: one length, set in one place."""
+    return dataclasses.replace(
+        config,
+        encoder=dataclasses.replace(config.encoder, segment_length=config.segment_length),
+        oppo=dataclasses.replace(config.oppo, context_length=config.segment_length),
+    )
 
 
 def resolve(profile: str = "paper", overrides: dict[str, Any] | None = None) -> RunConfig:

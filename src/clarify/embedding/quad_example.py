@@ -10,7 +10,8 @@ and the embeddings' first principal component (about 0.94 over seeds 0-2).
 
 L_quad is linear in the embedding scale, so with lambda_norm = 0.1 the squared norm penalty
 settles at ||z|| of about 10-15 rather than 1 (the scale where its pull balances L_quad's push);
-with the paper's literal max(||z||, 1) the scale grows without bound (``norm_form="max"``).
+with the paper's literal max(||z||, 1) the scale grows without bound (``norm_form="max"``);
+``norm_form="sphere"`` optimises the projections z / ||z|| (||z|| = 1 exactly).
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def _optimise(values, rng, generator, steps, queries_per_step, lr, lambda_quad, 
         minus = torch.where(gap > 0, second, first)[clear]
         # every ordered pair (i, j), i != j, of this minibatch's clear queries
         i, j = ordered_pairs(len(plus))
-        z = embeddings
+        # norm_form="sphere": the embedding is the projection onto the unit sphere (as in the encoder).
+        z = embeddings / embeddings.norm(dim=1, keepdim=True).clamp_min(1e-6) if norm_form == "sphere" else embeddings
         quad = quadrilateral_loss(z[plus[i]], z[minus[i]], z[plus[j]], z[minus[j]])
         norm = norm_loss(z[torch.cat([first, second])], form=norm_form)
         loss = lambda_quad * quad + lambda_norm * norm
@@ -103,6 +105,8 @@ def run_quad_example(
     embeddings, losses = optimise_quad_embeddings(
         values, rng, generator, steps=steps, queries_per_step=queries_per_step, norm_form=norm_form
     )
+    if norm_form == "sphere":
+        embeddings = embeddings / np.maximum(np.linalg.norm(embeddings, axis=1, keepdims=True), 1e-6)
     norms = np.linalg.norm(embeddings, axis=1)
     summary = {
         "points": n_points,
