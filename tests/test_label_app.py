@@ -462,6 +462,20 @@ def test_a_half_labelled_human_run_is_not_finished_by_the_scripted_teacher(datas
     assert not (run_dir / "summary.json").exists()
 
 
+def test_a_fully_labelled_human_run_trains_its_policy_on_the_persons_labels(dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    with open_session(run_dir, dataset) as session:
+        client = TestClient(create_app(session))
+        label_all(client, ["left", "right", "cant_tell", "right", "right", "left"])
+        client.post("/api/submit", json={"labeler": "ann", "batch": wait_state(client)["batch"]["id"]})
+        assert wait_state(client)["phase"] == "finished"
+    summary = train_policy(run_dir, progress=False)
+    assert summary["labels"] == {"total": 6, "clear": 5, "no_cop": 1, "clarity_ratio": 5 / 6}
+    assert len(summary["policy"]["curve"]) == 2 and (run_dir / "summary.json").is_file()
+    with np.load(run_dir / "labels.npz") as f:
+        assert f["label"].tolist() == [0, 1, 2, 1, 1, 0]
+
+
 def test_human_columns_compare_the_person_with_the_scripted_teacher(dataset, tmp_path):
     run_dir = tmp_path / "run"
     path, ds = dataset

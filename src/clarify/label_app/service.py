@@ -47,8 +47,8 @@ def is_loopback(host: str) -> bool:
 
 def check_bind(host: str, port: int, token: str | None) -> None:
     """A non-loopback bind needs a token; a token must be long and URL-safe."""
-    if not 0 <= port < 65536:
-        raise ClarifyError(f"port must be in [0, 65535], got {port}")
+    if not 0 < port < 65536:
+        raise ClarifyError(f"port must be in [1, 65535], got {port}")
     if token is not None and not TOKEN_PATTERN.fullmatch(token):
         raise ClarifyError("token must be 16-256 characters from A-Z a-z 0-9 _ . ~ - "
                            "(e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")

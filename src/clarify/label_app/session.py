@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from clarify.errors import ClarifyError
+from clarify.feedback.labels import Label
 from clarify.label_app.prompts import prompt_for
 from clarify.label_app.store import ANSWERS, Batch, Conflict, LabelStore, Query
 from clarify.label_app.videos import VideoCache
@@ -326,7 +327,9 @@ class RunSession(LabelSession):
         return {"submitted": batch.id}
 
     def _finished_state(self, labeler: str) -> dict:
-        return {"message": f"All {self.run.budget} labels are in.",
+        labels = [a["label"] for a in self.store.live_answers()]
+        unclear = sum(label == Label.NO_COP for label in labels)
+        return {"message": f"All {len(labels)} labels are in: {len(labels) - unclear} clear, {unclear} can't tell.",
                 "next_step": f"clarify label train {self.run.dir.root}"}
 
 

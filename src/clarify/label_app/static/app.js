@@ -29,7 +29,7 @@ async function api(path, body) {
 }
 
 function setBar(bar, text, done, total) {
-  $(bar).style.width = total ? (100 * done / total).toFixed(1) + "%" : "0";
+  $(bar).style.width = total ? (100 * done / total).toFixed(1) + "%" : "0%";
   $(text).textContent = total ? `${done} / ${total}` : "";
 }
 
@@ -141,13 +141,14 @@ function render() {
   $("run-label").textContent = s.mode === "calibrate" ? "Your pairs" : "Whole run";
   setBar("run-bar", "run-text", s.progress.labels, s.progress.budget);
   const busyPhase = ["starting", "proposing", "training"].includes(s.phase) || (s.phase === "labelling" && !s.query && !s.can_submit);
-  $("status").textContent = s.phase === "training" ? "Retraining: " + s.message : s.message;
+  $("status").textContent = s.phase === "finished" ? "" : s.message;
   $("status").className = busyPhase ? "busy" : "";
   document.body.dataset.phase = s.phase;
   document.body.dataset.batch = b ? String(b.id) : "";
   $("pair").hidden = !s.query;
   $("answer-buttons").hidden = !s.query;
   $("btn-submit").hidden = !s.can_submit;
+  $("btn-undo").hidden = s.phase !== "labelling";
   showQuery(s.query);
   showDone(s);
   updateButtons();
