@@ -5,12 +5,12 @@ import io
 import numpy as np
 import pytest
 import torch
-from conftest import synthetic_dataset
 
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
 from clarify.policy.oppo import OPPOConfig, OPPOLearner, OPPOPolicy, norm_loss, triplet_loss
+from conftest import synthetic_dataset
 
 TINY = {
     "embedding_dim": 4,
@@ -107,6 +107,35 @@ def test_evaluation_context_matches_training_and_restarts_at_the_horizon():
     # After `horizon` steps every row starts a new episode: the first action repeats exactly.
     again = policy.act(np.stack([episodes[0][0], episodes[1][0]]))
     np.testing.assert_allclose(again, played[0], atol=1e-6)
+
+
+def test_env_ids_and_episode_starts_keep_each_env_its_own_context():
+    _, _, learner = _learner()
+    make = lambda: OPPOPolicy(  # noqa: E731
+        learner.policy, learner.z_star.detach(), learner.state_mean, learner.state_std, 6, 40, 1000
+    )
+    rng = np.random.default_rng(4)
+    episode_a, episode_b, episode_c = (rng.normal(size=(9, 5)).astype(np.float32) for _ in range(3))
+    # Env 0 plays episode a; env 1 plays b for 4 steps, then starts c; later env 0 is no longer stepped.
+    shared = make()
+    out_a, out_c = [], []
+    for t in range(4):
+        actions = shared.act(np.stack([episode_a[t], episode_b[t]]), env_ids=np.array([0, 1]))
+        out_a.append(actions[0])
+    for t in range(7):
+        batch = [episode_c[t]] + ([episode_a[4 + t]] if t < 5 else [])
+        ids = [1] + ([0] if t < 5 else [])
+        actions = shared.act(
+            np.stack(batch), env_ids=np.array(ids), episode_start=np.array([t == 0] + [False] * (len(ids) - 1))
+        )
+        out_c.append(actions[0])
+        if t < 5:
+            out_a.append(actions[1])
+    alone_a, alone_c = make(), make()
+    np.testing.assert_allclose(np.stack(out_a), np.concatenate([alone_a.act(o[None]) for o in episode_a]), atol=1e-6)
+    np.testing.assert_allclose(
+        np.stack(out_c), np.concatenate([alone_c.act(o[None]) for o in episode_c[:7]]), atol=1e-6
+    )
 
 
 def _fake_evaluate(scores):

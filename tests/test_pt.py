@@ -5,12 +5,12 @@ import io
 import numpy as np
 import pytest
 import torch
-from conftest import synthetic_dataset
 
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
 from clarify.reward.pt import PTConfig, PTRewardModel, preference_cross_entropy
+from conftest import synthetic_dataset
 
 TINY = {"embed_dim": 32, "n_heads": 2, "attention_dim": 16, "batch_size": 32, "epochs": 5}
 

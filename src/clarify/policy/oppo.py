@@ -35,23 +35,22 @@ Evaluation: ``OPPOPolicy.act`` keeps, for every env of the evaluator's batch, th
 actions. ``PolicyEvaluator`` does not say when an episode starts, so ``act`` infers it: a new batch
 size starts every row afresh, and a row whose counter reached the task's horizon starts again
 (every env of a task runs exactly ``horizon`` steps unless ``stop_on_success``); an evaluator that
-knows better can call ``begin_episodes(rows)``.
+knows better passes ``env_ids`` and ``episode_start`` (``OPPOPolicy.act``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Literal
+from dataclasses import asdict
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from clarify.configs import OPPOConfig
 from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
@@ -61,95 +60,6 @@ from clarify.policy.base import Evaluate, PolicyResult
 from clarify.tasks import get_task
 
 LOSS_NAMES = ("loss", "recon", "pref", "norm", "z_star_pref")
-
-
-@dataclass
-class OPPOConfig:
-    """OPPO settings; defaults are the CLARIFY paper's appendix table (OPPO row) where it gives one,
-    otherwise OPPO's code (BASELINES.md 2.2-2.5)."""
-
-    embedding_dim: int = 16
-    """Dimension of z and z* (paper table: embedding dimension 16; OPPO's human-label variant)."""
-    hidden_dim: int = 128
-    """Transformer width of encoder and policy (OPPO's code: 128; the paper's table does not list it)."""
-    n_layers: int = 4
-    """Blocks in the encoder, and again in the policy (paper table: 4)."""
-    n_heads: int = 4
-    """Attention heads per block (paper table: 4)."""
-    ffn_multiplier: int = 4
-    """Feed-forward width as a multiple of hidden_dim (OPPO's 512 = 4 x 128)."""
-    context_length: int = 50
-    """K: steps of a reconstruction segment and of the policy's context at evaluation (paper table: 50)."""
-    max_timestep: int = 1000
-    """Size of the absolute-timestep table; datasets with longer episodes are rejected."""
-    dropout: float = 0.1
-    """Dropout on token embeddings, attention probabilities and residual branches (paper table: 0.1)."""
-    activation: Literal["relu", "gelu"] = "relu"
-    """Feed-forward activation (paper table: ReLU)."""
-    lr: float = 1e-4
-    """AdamW learning rate of encoder and policy (paper table: 1e-4)."""
-    z_star_lr: float = 1e-3
-    """AdamW learning rate of z* (paper table: 1e-3)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay of encoder, policy and z* (paper table: 1e-4; OPPO decays z* too)."""
-    grad_clip: float = 0.25
-    """Max gradient norm, applied to the encoder and to the policy separately (paper table: 0.25)."""
-    warmup_steps: int = 10000
-    """Linear warmup of the policy's learning rate over this many updates (OPPO's only schedule)."""
-    alpha: float = 0.5
-    """Weight of L_pref in the encoder/policy loss (paper table: alpha 0.5; OPPO's pref_loss_ratio)."""
-    beta: float = 0.1
-    """Weight of L_norm (paper table: beta 0.1; OPPO's phi_norm_loss_ratio)."""
-    margin: float = 1.0
-    """Triplet loss margin (paper table: 1)."""
-    z_star_init_std: float = 1.0
-    """z* is initialised N(0, std^2) (OPPO's human-label variant: 1; the scripted one uses 2)."""
-    batch_size: int = 256
-    """Labelled pairs per update, drawn with replacement from the run's clear answers (paper table: 256)."""
-    recon_batch_size: int = 256
-    """Random dataset segments of K steps per update for L_rec (as the encoder's recon batch)."""
-    num_updates: int = 100000
-    """Updates in all (OPPO: 100 iterations x 1000 steps)."""
-    eval_every: int = 5000
-    """Evaluate (and checkpoint) every this many updates and after the last (the paper's IQL protocol)."""
-    state_norm_eps: float = 1e-3
-    """Added to the dataset state std before dividing."""
-    bf16: Literal["off", "on", "auto"] = "off"
-    """CPU bf16 autocast for matmuls in training: "off", "on", or "auto" (CPUs with AMX-BF16 or AVX512-BF16).
-    Weights, optimizers, losses and the residual stream stay fp32; evaluation runs in fp32."""
-
-    def __post_init__(self) -> None:
-        for name in (
-            "embedding_dim",
-            "hidden_dim",
-            "n_layers",
-            "n_heads",
-            "ffn_multiplier",
-            "context_length",
-            "max_timestep",
-            "batch_size",
-            "recon_batch_size",
-            "num_updates",
-            "eval_every",
-        ):
-            if getattr(self, name) < 1:
-                raise ClarifyError(f"oppo.{name} must be >= 1, got {getattr(self, name)}")
-        if self.hidden_dim % self.n_heads:
-            raise ClarifyError(f"oppo.hidden_dim {self.hidden_dim} is not divisible by oppo.n_heads {self.n_heads}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ClarifyError(f"oppo.dropout must be in [0, 1), got {self.dropout}")
-        for name in ("lr", "z_star_lr", "grad_clip"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ClarifyError(f"oppo.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("weight_decay", "alpha", "beta", "margin", "z_star_init_std", "warmup_steps"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ClarifyError(f"oppo.{name} must be >= 0, got {getattr(self, name)}")
-        if not self.state_norm_eps > 0:
-            raise ClarifyError(f"oppo.state_norm_eps must be > 0, got {self.state_norm_eps}")
-        if self.activation not in ("relu", "gelu"):
-            raise ClarifyError(f"oppo.activation must be 'relu' or 'gelu', got {self.activation!r}")
-        if self.bf16 not in ("off", "on", "auto"):
-            raise ClarifyError(f"oppo.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -284,49 +194,74 @@ class OPPOPolicy:
         self._states = torch.zeros(n, k, self.obs_dim, device=self.device)
         self._actions = torch.zeros(n, k, self.act_dim, device=self.device)
         self._timesteps = torch.zeros(n, k, dtype=torch.int64, device=self.device)
-        self._steps = np.zeros(n, np.int64)  # steps played in each row's current episode
+        self._steps = np.zeros(n, np.int64)  # steps played in each env's current episode
+
+    def _grow(self, n: int) -> None:
+        """Room for envs 0..n-1, keeping the contexts of the envs already seen."""
+        old = (self._states, self._actions, self._timesteps, self._steps)
+        self._reset_all(n)
+        m = len(old[3])
+        self._states[:m], self._actions[:m], self._timesteps[:m] = old[:3]
+        self._steps[:m] = old[3]
 
     def reset(self) -> None:
         """Forget every context (the next ``act`` starts new episodes)."""
         self._reset_all(0)
 
-    def begin_episodes(self, rows: np.ndarray) -> None:
-        """Rows of the next ``act`` batch that start a new episode (for evaluators that know)."""
-        self._steps[np.asarray(rows)] = 0
-
     @torch.no_grad()
-    def act(self, observations: np.ndarray) -> np.ndarray:
-        """Deterministic actions ``(n, act_dim)`` for one observation per env; updates each env's context."""
+    def act(
+        self,
+        observations: np.ndarray,
+        env_ids: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Deterministic actions ``(n, act_dim)`` for one observation per env; updates each env's context.
+
+        ``env_ids`` (n,) names the env of each row and ``episode_start`` (n,) bool marks rows whose
+        observation is an episode's first; an evaluator that passes both may step envs in any order
+        and with episodes of any length. Without them row i is env i, a new batch size restarts every
+        env, and an env restarts after ``horizon`` steps (lockstep episodes of the task's length).
+        """
         observations = np.asarray(observations, np.float32)
         n = len(observations)
-        if n != len(self._steps):
-            self._reset_all(n)
-        self._steps[self._steps >= self.horizon] = 0
-        steps = torch.as_tensor(self._steps, device=self.device)
+        if env_ids is None:
+            if n != len(self._steps):
+                self._reset_all(n)
+            slots = np.arange(n)
+        else:
+            slots = np.asarray(env_ids, np.int64).reshape(n)
+            if n and slots.max() >= len(self._steps):
+                self._grow(int(slots.max()) + 1)
+        restart = self._steps[slots] >= self.horizon
+        if episode_start is not None:
+            restart |= np.asarray(episode_start, bool).reshape(n)
+        self._steps[slots[restart]] = 0
+
+        index = torch.as_tensor(slots, device=self.device)
+        states, actions, timesteps = self._states[index], self._actions[index], self._timesteps[index]
+        steps = torch.as_tensor(self._steps[slots], device=self.device)
         k = self.context_length
         full = steps >= k
-        if bool(full.any()):  # slide the window of rows that already hold K steps
-            for buffer in (self._states, self._actions, self._timesteps):
+        if bool(full.any()):  # slide the window of envs that already hold K steps
+            for buffer in (states, actions, timesteps):
                 buffer[full] = buffer[full].roll(-1, dims=1)
+        fresh = steps == 0
+        if bool(fresh.any()):  # a new episode: forget the old context
+            states[fresh], actions[fresh], timesteps[fresh] = 0.0, 0.0, 0
         position = steps.clamp(max=k - 1)
         rows = torch.arange(n, device=self.device)
-        if bool((steps == 0).any()):  # a new episode: forget the old context
-            fresh = steps == 0
-            self._states[fresh] = 0.0
-            self._actions[fresh] = 0.0
-            self._timesteps[fresh] = 0
         normalized = (observations - self.state_mean) / self.state_std
-        self._states[rows, position] = torch.as_tensor(normalized, device=self.device)
-        self._actions[rows, position] = 0.0  # a_t is not seen by the s_t token (causal), any value works
-        self._timesteps[rows, position] = steps.clamp(max=self.max_timestep - 1)
+        states[rows, position] = torch.as_tensor(normalized, device=self.device)
+        actions[rows, position] = 0.0  # a_t is not seen by the s_t token (causal), any value works
+        timesteps[rows, position] = steps.clamp(max=self.max_timestep - 1)
         was_training = self.policy.training
         self.policy.eval()
-        predicted = self.policy(self.z_star, self._states, self._actions, self._timesteps)
+        chosen = self.policy(self.z_star, states, actions, timesteps)[rows, position]
         self.policy.train(was_training)
-        actions = predicted[rows, position]
-        self._actions[rows, position] = actions
-        self._steps += 1
-        return actions.float().cpu().numpy()
+        actions[rows, position] = chosen
+        self._states[index], self._actions[index], self._timesteps[index] = states, actions, timesteps
+        self._steps[slots] += 1
+        return chosen.float().cpu().numpy()
 
     __call__ = act
 

@@ -39,15 +39,14 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import math
-from dataclasses import asdict, dataclass
-from typing import Literal
+from dataclasses import asdict
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from clarify.configs import PTConfig
 from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
@@ -58,75 +57,6 @@ from clarify.nets.transformer import (
     init_gpt_weights,
     use_cpu_bf16,
 )
-
-
-@dataclass
-class PTConfig:
-    """Preference Transformer settings; defaults are the CLARIFY paper's appendix table (PT row) where it
-    gives one, otherwise the PT paper's README command (BASELINES.md 1.5)."""
-
-    embed_dim: int = 256
-    """Transformer width D (paper table: embedding dimension 256)."""
-    n_layers: int = 1
-    """Causal transformer blocks (paper table: 1)."""
-    n_heads: int = 4
-    """Attention heads per block (paper table: 4)."""
-    ffn_multiplier: int = 4
-    """Feed-forward width as a multiple of embed_dim (GPT-2's 4)."""
-    attention_dim: int = 256
-    """Query/key width of the preference-attention layer (PT: 256)."""
-    dropout: float = 0.1
-    """Dropout on token embeddings, attention probabilities and residual branches (paper table: 0.1)."""
-    activation: Literal["relu", "gelu"] = "relu"
-    """Feed-forward activation (PT overrides GPT-2's GELU with ReLU; BASELINES.md pitfall 6)."""
-    lr: float = 3e-4
-    """AdamW learning rate, constant (PT's warmup-cosine ran between 1e-4 and a 1e-3 peak; pitfall 9)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay (PT: 1e-4)."""
-    batch_size: int = 256
-    """Labelled queries per gradient step (PT: 256)."""
-    epochs: int = 50
-    """Passes over every usable label after each round (as n_reward of the MLP ensemble, Table 9). At M = 50
-    labels per round this is 50 steps after round 1 and 200 after round 20 (1000 labels, batch 256)."""
-    max_segment_length: int = 1000
-    """Size of the timestep table (timesteps count from a segment's start); longer segments are rejected."""
-    state_norm_eps: float = 1e-3
-    """Added to the dataset state std before dividing."""
-    relabel_batch: int = 1024
-    """Windows per forward pass when relabelling (memory only; results do not depend on it)."""
-    bf16: Literal["off", "on", "auto"] = "off"
-    """CPU bf16 autocast for matmuls: "off", "on", or "auto" (on CPUs with AMX-BF16 or AVX512-BF16). Weights,
-    optimizer, losses and the residual stream stay fp32; predictions and relabelling always run in fp32."""
-
-    def __post_init__(self) -> None:
-        for name in (
-            "embed_dim",
-            "n_layers",
-            "n_heads",
-            "ffn_multiplier",
-            "attention_dim",
-            "batch_size",
-            "max_segment_length",
-            "relabel_batch",
-        ):
-            if getattr(self, name) < 1:
-                raise ClarifyError(f"pt.{name} must be >= 1, got {getattr(self, name)}")
-        if self.embed_dim % self.n_heads:
-            raise ClarifyError(f"pt.embed_dim {self.embed_dim} is not divisible by pt.n_heads {self.n_heads}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ClarifyError(f"pt.dropout must be in [0, 1), got {self.dropout}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ClarifyError(f"pt.lr must be > 0, got {self.lr}")
-        if not self.weight_decay >= 0:
-            raise ClarifyError(f"pt.weight_decay must be >= 0, got {self.weight_decay}")
-        if self.epochs < 0:
-            raise ClarifyError(f"pt.epochs must be >= 0, got {self.epochs}")
-        if self.activation not in ("relu", "gelu"):
-            raise ClarifyError(f"pt.activation must be 'relu' or 'gelu', got {self.activation!r}")
-        if self.bf16 not in ("off", "on", "auto"):
-            raise ClarifyError(f"pt.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
-        if not self.state_norm_eps > 0:
-            raise ClarifyError(f"pt.state_norm_eps must be > 0, got {self.state_norm_eps}")
 
 
 class PreferenceTransformer(nn.Module):
