@@ -63,10 +63,13 @@ def test_table1_on_a_plain_tree_of_run_directories(tmp_path):
         if seed < 2:
             fake_run(results / f"hammer-clarify-{seed}", task="hammer", method="clarify", seed=seed, score=5.0)
         fake_run(results / f"hammer-mr-{seed}", task="hammer", method="mr", seed=seed, score=1.0)
+        fake_run(results / f"gt-{seed}", method="iql-gt", seed=seed, score=90.0, skip=0.7)  # no skip rate of its own
     (results / "a" / "mr-0" / "checkpoints" / "junk").mkdir(parents=True)  # not searched: inside a run
     report = write_report(results, paper=True)
     table = report.tables[0].markdown()
     assert row(table, "mr")[0].startswith("20.00 ± 8.16 (paper 14.46 ± 5.27)")
+    assert "| - | iql-gt | 90.00 ± 0.00 (paper 76.50 ± 1.73) | missing (paper 72.00 ± 2.35) |" in table  # unranked
+    assert "| 0.7 |" not in table
     assert row(table, "oprl")[0].startswith("_50.00 ± 8.16_")  # second best
     assert row(table, "clarify")[0].startswith("**80.00 ± 8.16**")  # best
     assert row(table, "clarify")[1].startswith("**5.00 ± 0.00 (2/3 seeds)**")

@@ -431,12 +431,11 @@ def _format_setting(value: Any) -> str:
 
 
 def _asks_queries(method: str, records: list[RunRecord]) -> bool:
-    from clarify.methods import get_method
-
-    try:
-        return get_method(method).selector is not None
-    except ClarifyError:  # a method this version does not know: trust its summaries
-        return any((r.summary or {}).get("labels", {}).get("total", 0) for r in records if r.method == method)
+    """From the summaries (no import of the methods, hence of torch): a method whose finished runs hold
+    no label asks no queries (iql-gt); one with no finished run yet is assumed to ask."""
+    totals = [(r.summary.get("labels") or {}).get("total") for r in records
+              if r.method == method and r.summary is not None]
+    return not totals or any(totals)
 
 
 @dataclass
@@ -629,8 +628,8 @@ def _grid_table(
                 reference = paper_value(skip, mv[0], t) if paper and not mv[1] else None
                 if reference is not None:
                     mean, std = reference
-                    spread = f" ± {std:.{digits}f}" if std is not None else ""
-                    text += f" (paper {mean:.{digits}f}{suffix}{spread})"
+                    spread = f" ± {std:.2f}" if std is not None else ""  # as printed in the paper
+                    text += f" (paper {mean:.2f}{suffix}{spread})"
                 row.append(text)
             rows.append(row)
     notes = ["Mean ± std over seeds (population std); **best**, _second best_ per column and skip rate."]
@@ -878,6 +877,8 @@ def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
                     ax.fill_between(x, mean - std, mean + std, color=f"C{i}", alpha=0.2)
                     drawn = True
                 ax.set(title=task, xlabel="IQL updates" if kind == "policy" else "labels", ylabel=ylabel)
+                if kind == "clarity":
+                    ax.set_ylim(0, 1.02)
                 if ax.has_data():
                     ax.legend(fontsize=7)
             fig.suptitle(f"skip rate {skip:g}")

@@ -237,7 +237,8 @@ class Cell:
 def _asks_queries(method: str) -> bool:
     from clarify.methods import get_method
 
-    return get_method(method).selector is not None
+    spec = get_method(method)
+    return getattr(spec, "feedback", getattr(spec, "selector", None)) is not None
 
 
 def _default_source(task: str) -> str:
@@ -482,23 +483,24 @@ def check_cell(cell: Cell) -> RunConfig:
 
 
 def check_composition(config: RunConfig) -> None:
-    """The part of ``methods.build_parts``' checks that needs no dataset: budget, selector and method fit."""
+    """The checks of ``methods.build_parts`` that need no dataset: the budget fits a round, and an explicit
+    ``selection.selector`` exists and gets the embedding it reads. (The rest fails in the cell itself.)"""
     from clarify.methods import get_method
     from clarify.selection import make_selector
     from clarify.tasks import get_task
 
     method = get_method(config.method)
     budget = config.feedback or get_task(config.task).paper_feedback
-    if method.selector is not None:
-        if budget < config.query_batch:
-            raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} "
-                               "queries")
-        selector = make_selector(config.selection.selector or method.selector, config.selection)
+    if _asks_queries(config.method) and budget < config.query_batch:
+        raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} "
+                           "queries")
+    if config.selection.selector:
+        if not _asks_queries(config.method):
+            raise ClarifyError(f"method {method.name!r} asks no queries; selection.selector does not apply")
+        selector = make_selector(config.selection.selector, config.selection)
         if selector.needs_embedding and not method.uses_encoder:
             raise ClarifyError(f"selector {selector.name!r} reads embeddings, but method {method.name!r} trains "
                                "no encoder")
-    elif config.selection.selector:
-        raise ClarifyError(f"method {method.name!r} asks no queries; selection.selector does not apply")
 
 
 def _sac_generator() -> Callable[..., Any] | None:
