@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -16,7 +17,15 @@ import pytest
 
 from clarify.cli import main
 from clarify.errors import ClarifyError
-from clarify.sweep import ERROR_FILE, SWEEP_FILE, build_grid, check_or_write_sweep_file, parse_list, parse_set
+from clarify.sweep import (
+    ERROR_FILE,
+    SWEEP_FILE,
+    Progress,
+    build_grid,
+    check_or_write_sweep_file,
+    parse_list,
+    parse_set,
+)
 
 # Tiny runs: a few IQL updates and one evaluation episode, on 4-episode scripted datasets.
 TINY = ["--profile", "smoke", "--set", "iql.num_updates=20", "--set", "iql.eval_every=10",
@@ -108,6 +117,20 @@ def test_another_grid_on_the_same_directory_is_refused(tmp_path):
     assert main(["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
                  "--profile", "smoke", "--out", str(tmp_path)]) == 2
     assert (tmp_path / SWEEP_FILE).read_text() == before
+
+
+def test_progress_lines_and_eta_off_a_terminal():
+    stream = io.StringIO()
+    board = Progress(total=6, done=1, workers=2, live=False, stream=stream)
+    board.update(running=2, pending=3)
+    board.durations.append(40.0)  # one cell took 40 s: (3 pending + 2 running / 2) x 40 s / 2 workers
+    board.done, board.failed = 2, 1
+    board.update(running=2, pending=1)
+    board.update(running=2, pending=1)  # nothing changed: no new line
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 2
+    assert lines[0].endswith("1/6 cells: 1 done, 2 running, 0 failed, 3 pending; ETA ?")
+    assert lines[1].endswith("3/6 cells: 2 done, 2 running, 1 failed, 1 pending; ETA 40s")
 
 
 # -- running --------------------------------------------------------------------------------------

@@ -244,7 +244,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{len(grid.cells)} cells; nothing written")
         return 0
     result = run_sweep(grid, args.out, backend=args.backend, workers=args.workers, ray_address=args.ray_address,
-                       ray_temp_dir=args.ray_temp_dir, cpus_per_cell=args.cpus_per_cell)
+                       ray_temp_dir=args.ray_temp_dir, cpus_per_cell=args.cpus_per_cell,
+                       gpus_per_cell=args.gpus_per_cell)
     return 1 if result.failed else 0
 
 
@@ -355,6 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", help="join this Ray cluster (default: start a local one)")
     p.add_argument("--ray-temp-dir", help="temp dir of a local Ray instance")
     p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs a Ray cell asks for (default: 1)")
+    p.add_argument("--gpus-per-cell", type=float, default=1.0,
+                   help="GPUs a Ray cell on cuda asks for; a fraction shares a GPU (default: 1)")
     p.add_argument("--dry-run", action="store_true", help="list the cells and exit; nothing is written")
     p.add_argument("--out", required=True, help="sweep directory (re-run the same command to resume)")
     p.set_defaults(func=cmd_sweep)

@@ -767,7 +767,7 @@ class RayBackend:
     name = "ray"
 
     def __init__(self, address: str | None = None, workers: int | None = None, cpus_per_cell: float = 1.0,
-                 temp_dir: str | None = None):
+                 temp_dir: str | None = None, gpus_per_cell: float = 1.0):
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         try:
             import ray
@@ -787,7 +787,7 @@ class RayBackend:
             raise ClarifyError(f"ray: cannot start or join a cluster ({_one_line(str(error), 200)})") from None
         self.workers = int(ray.cluster_resources().get("CPU", 1) // cpus_per_cell) or 1
         self.address = getattr(context, "address_info", {}).get("address", address)
-        self.cpus = cpus_per_cell
+        self.cpus, self.gpus = cpus_per_cell, gpus_per_cell
         self.threads = max(1, int(cpus_per_cell))
         self._data_task = ray.remote(num_cpus=cpus_per_cell)(ensure_dataset)
         self._cell_task = ray.remote(execute_cell)
@@ -796,7 +796,7 @@ class RayBackend:
         return self._data_task.remote(data, path)
 
     def submit_cell(self, cell: dict, root: str, device: str):
-        gpus = 1 if device == "cuda" else 0
+        gpus = self.gpus if device == "cuda" else 0  # a fraction lets several cells share one GPU
         return self._cell_task.options(num_cpus=self.cpus, num_gpus=gpus).remote(cell, root, self.threads)
 
     def wait(self, handles: list, timeout: float) -> list:
@@ -924,6 +924,7 @@ def run_sweep(
     ray_address: str | None = None,
     ray_temp_dir: str | None = None,
     cpus_per_cell: float = 1.0,
+    gpus_per_cell: float = 1.0,
     progress: bool | None = None,
     stream=None,
     command: list[str] | None = None,
@@ -935,6 +936,10 @@ def run_sweep(
         raise ClarifyError(f"--backend must be local or ray, got {backend!r}")
     if workers is not None and workers < 1:
         raise ClarifyError(f"--workers must be >= 1, got {workers}")
+    if cpus_per_cell <= 0:
+        raise ClarifyError(f"--cpus-per-cell must be > 0, got {cpus_per_cell}")
+    if gpus_per_cell <= 0 or (gpus_per_cell > 1 and not float(gpus_per_cell).is_integer()):  # Ray's rule
+        raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
     if root.exists() and not root.is_dir():
         raise ClarifyError(f"{root}: exists and is not a directory")
     if (root / SWEEP_FILE).exists():  # refuse another grid before taking any lock or writing anything
@@ -960,7 +965,7 @@ def run_sweep(
         retry = sum((root / c.path / ERROR_FILE).is_file() for c in todo)
         engine: LocalBackend | RayBackend
         if backend == "ray":
-            engine = RayBackend(ray_address, workers, cpus_per_cell, ray_temp_dir)
+            engine = RayBackend(ray_address, workers, cpus_per_cell, ray_temp_dir, gpus_per_cell)
         else:
             engine = LocalBackend(workers)
         where = f"Ray at {engine.address}" if backend == "ray" else f"{engine.workers} local worker process(es)"
