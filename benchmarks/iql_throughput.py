@@ -3,14 +3,20 @@
 Both learners are built by ``clarify.policy.iql.make_learner`` exactly as ``train_iql`` builds
 them and are fed by the same ``TransitionSampler``; the plain one (``ReferenceIQL``: one
 ``nn.Module`` per network, three Adam optimisers, autograd, eager mode) is the reference. After
-a warm-up (which includes the one-off ``torch.compile`` of the loss kernel), timing alternates
+a warm-up (which includes the one-off ``torch.compile`` of the loss gradients), timing alternates
 between the two in short rounds so both see the same machine load; the reported rates are
-medians over rounds and the ratio is the median of per-round ratios.
+medians over rounds and the ratio is the median of per-round ratios. ``--clock cpu`` times with
+the process's CPU time (updates per CPU-second), which a busy shared machine disturbs less.
 
     python benchmarks/iql_throughput.py                  # CPU, 2 threads, Metaworld sizes
     python benchmarks/iql_throughput.py --json           # one JSON line
     python benchmarks/iql_throughput.py --device cuda
+    python benchmarks/iql_throughput.py --threads 1 --clock cpu --precision float32
+    python benchmarks/iql_throughput.py --clock cpu --against /tmp/iql-base/src/clarify/policy/iql.py
     python benchmarks/iql_throughput.py --compare-learning 2000 [--eval-episodes 20]
+
+``--against IQL_PY`` times this tree's ``FastIQL`` against another version's (an ``iql.py`` file,
+say today's from ``git worktree add /tmp/iql-base HEAD``) in one process, alternating rounds.
 
 ``--compare-learning N`` builds a real Metaworld dataset (random and noisy scripted-expert
 episodes of ``--task``, rewards min-max scaled), trains the reference, the fast path in fp32 and
@@ -22,6 +28,7 @@ curves, their relative deviations from the reference and, optionally, the final 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
@@ -39,11 +46,12 @@ from clarify.policy.iql import (  # noqa: E402
     IQLConfig,
     ReferenceIQL,
     TransitionSampler,
-    bf16_matmul_is_native,
     make_learner,
     pack_transitions,
     state_normalizer,
 )
+
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 
 
 def synthetic_transitions(n: int, obs_dim: int, act_dim: int, device: torch.device, seed: int = 0) -> torch.Tensor:
@@ -61,13 +69,37 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _rate(learner, sampler: TransitionSampler, updates: int, device: torch.device) -> float:
+def _rate(learner, sampler: TransitionSampler, updates: int, device: torch.device, clock=time.perf_counter) -> float:
     _sync(device)
-    start = time.perf_counter()
+    start = clock()
     for _ in range(updates):
         learner.update(sampler.sample())
     _sync(device)
-    return updates / (time.perf_counter() - start)
+    return updates / (clock() - start)
+
+
+def _alternate(learners: dict, samplers: dict, updates: dict, rounds: int, warmup: int, device, clock: str) -> dict:
+    """Rates of each learner over ``rounds`` alternating rounds (the order flips every round), after
+    ``warmup`` updates each; ``updates[name]`` updates per round."""
+    for name, learner in learners.items():
+        _rate(learner, samplers[name], warmup, device)
+    rates: dict[str, list[float]] = {name: [] for name in learners}
+    for round_ in range(rounds):
+        for name in list(learners)[:: 1 if round_ % 2 == 0 else -1]:
+            rates[name].append(_rate(learners[name], samplers[name], updates[name], device, CLOCKS[clock]))
+    return rates
+
+
+def _summary(rates: list[float], other: list[float]) -> dict:
+    ratios = [a / b for a, b in zip(rates, other)]
+    return {"ratio": statistics.median(ratios), "ratio_min": min(ratios), "ratio_max": max(ratios)}
+
+
+def _first_update(learner, sampler: TransitionSampler, device: torch.device) -> float:
+    """Seconds of the first update (it includes the one-off torch.compile)."""
+    start = time.perf_counter()
+    _rate(learner, sampler, 1, device)
+    return time.perf_counter() - start
 
 
 def measure_throughput(
@@ -78,7 +110,9 @@ def measure_throughput(
     updates: int = 100,
     rounds: int = 15,
     warmup: int = 30,
+    clock: str = "wall",
 ) -> dict:
+    """The fast learner against the plain CORL one."""
     transitions = synthetic_transitions(50_000, obs_dim, act_dim, device)
     learners = {
         name: make_learner(obs_dim, act_dim, config, implementation=name, device=device, seed=0)
@@ -88,30 +122,78 @@ def measure_throughput(
         name: TransitionSampler(transitions, config.batch_size, torch.Generator(device=device).manual_seed(1))
         for name in learners
     }
-    start = time.perf_counter()
-    _rate(learners["fast"], samplers["fast"], 1, device)  # includes the one-off torch.compile
-    first_update_s = time.perf_counter() - start
-    for name, learner in learners.items():
-        _rate(learner, samplers[name], warmup, device)
-    rates: dict[str, list[float]] = {name: [] for name in learners}
-    for _ in range(rounds):
-        for name, learner in learners.items():
-            # The reference is slower: give it fewer updates so a round's halves take similar time.
-            n = updates if name == "fast" else max(updates // 3, 10)
-            rates[name].append(_rate(learner, samplers[name], n, device))
-    ratios = [f / r for f, r in zip(rates["fast"], rates["reference"])]
+    first_update_s = _first_update(learners["fast"], samplers["fast"], device)
+    # The reference is slower: give it fewer updates so a round's halves take similar time.
+    per_round = {"fast": updates, "reference": max(updates // 3, 10)}
+    rates = _alternate(learners, samplers, per_round, rounds, warmup, device, clock)
     return {
         "updates_per_s": statistics.median(rates["fast"]),
         "reference_updates_per_s": statistics.median(rates["reference"]),
-        "ratio": statistics.median(ratios),
-        "ratio_min": min(ratios),
-        "ratio_max": max(ratios),
+        **_summary(rates["fast"], rates["reference"]),
         "best_updates_per_s": max(rates["fast"]),
         "best_reference_updates_per_s": max(rates["reference"]),
-        "device": str(device) if device.type != "cuda" else f"cuda ({torch.cuda.get_device_name(device)})",
-        "matmul_dtype": str(learners["fast"].matmul_dtype).removeprefix("torch."),
-        "compiled_losses": getattr(learners["fast"]._head_losses, "compiled", None) is not None,
+        **_setting(device, config, learners["fast"], clock, obs_dim, act_dim, rounds),
         "first_update_s": first_update_s,
+    }
+
+
+def load_baseline(path: str):
+    """Another version of ``clarify/policy/iql.py`` as a module (e.g. today's, from a worktree made
+    by ``git worktree add /tmp/iql-base HEAD``); its own imports resolve to this tree's package."""
+    spec = importlib.util.spec_from_file_location("iql_baseline", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"--against: cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def measure_against(
+    baseline,
+    device: torch.device,
+    config: IQLConfig,
+    obs_dim: int = 39,
+    act_dim: int = 4,
+    updates: int = 100,
+    rounds: int = 15,
+    warmup: int = 30,
+    clock: str = "wall",
+) -> dict:
+    """This tree's fast learner against ``baseline``'s (``load_baseline``), in one process,
+    alternating rounds on the same batches: the comparison a busy machine disturbs least."""
+    transitions = synthetic_transitions(50_000, obs_dim, act_dim, device)
+    shared = ("batch_size", "hidden_dim", "matmul_precision", "compile")
+    baseline_config = baseline.IQLConfig(**{k: getattr(config, k) for k in shared})
+    learners = {
+        "this": make_learner(obs_dim, act_dim, config, device=device, seed=0),
+        "baseline": baseline.make_learner(obs_dim, act_dim, baseline_config, device=device, seed=0),
+    }
+    samplers = {
+        name: TransitionSampler(transitions, config.batch_size, torch.Generator(device=device).manual_seed(1))
+        for name in learners
+    }
+    first = {name: _first_update(learner, samplers[name], device) for name, learner in learners.items()}
+    rates = _alternate(learners, samplers, dict.fromkeys(learners, updates), rounds, warmup, device, clock)
+    return {
+        "updates_per_s": statistics.median(rates["this"]),
+        "baseline_updates_per_s": statistics.median(rates["baseline"]),
+        **_summary(rates["this"], rates["baseline"]),
+        "baseline": baseline.__file__,
+        "baseline_matmul_dtype": str(learners["baseline"].matmul_dtype).removeprefix("torch."),
+        "baseline_compiled_losses": _compiled(learners["baseline"]),
+        **_setting(device, config, learners["this"], clock, obs_dim, act_dim, rounds),
+        "first_update_s": first["this"],
+        "baseline_first_update_s": first["baseline"],
+    }
+
+
+def _setting(device, config, fast, clock, obs_dim, act_dim, rounds) -> dict:
+    return {
+        "device": str(device) if device.type != "cuda" else f"cuda ({torch.cuda.get_device_name(device)})",
+        "matmul_dtype": str(fast.matmul_dtype).removeprefix("torch."),
+        "compiled_losses": _compiled(fast),
+        "clock": clock,
         "threads": torch.get_num_threads(),
         "batch_size": config.batch_size,
         "hidden_dim": config.hidden_dim,
@@ -119,6 +201,12 @@ def measure_throughput(
         "act_dim": act_dim,
         "rounds": rounds,
     }
+
+
+def _compiled(fast) -> bool:
+    """Whether the fast learner's loss computation runs compiled (this tree's or an older one's)."""
+    losses = getattr(fast, "_loss_gradients", None) or getattr(fast, "_head_losses", None)
+    return getattr(losses, "compiled", None) is not None
 
 
 # ---- learning equivalence ------------------------------------------------------------------------
@@ -160,12 +248,15 @@ def metaworld_dataset(task: str, episodes: int, seed: int = 0) -> dict[str, np.n
     }
 
 
-def compare_learning(task: str, updates: int, episodes: int, seed: int = 0, window: int = 100, eval_episodes: int = 0) -> dict:
+def compare_learning(
+    task: str, updates: int, episodes: int, seed: int = 0, window: int = 100, eval_episodes: int = 0
+) -> dict:
     """Loss curves of the reference and the fast path (fp32, and bf16 where native) trained from the
     same initial weights on the same batches; a second reference run on other batches (same init)
     measures how far two equally valid runs drift apart. Optionally evaluates the final policies."""
     import warnings
 
+    from clarify.nets.precision import cpu_bf16_support
     from clarify.policy.evaluate import PolicyEvaluator
     from clarify.policy.iql import IQLPolicy
 
@@ -182,7 +273,7 @@ def compare_learning(task: str, updates: int, episodes: int, seed: int = 0, wind
     reference = ReferenceIQL(obs_dim, act_dim, config, seed=seed)
     other_batches = ReferenceIQL(obs_dim, act_dim, config, seed=seed)  # same init (same seed)
     runs = {"reference": (reference, seed + 1), "reference_other_batches": (other_batches, seed + 2)}
-    for precision in ["float32"] + (["bfloat16"] if bf16_matmul_is_native() else []):
+    for precision in ["float32"] + (["bfloat16"] if cpu_bf16_support() else []):
         fast = FastIQL(obs_dim, act_dim, IQLConfig(num_updates=updates, matmul_precision=precision))
         fast.load_reference(reference)
         runs[f"fast_{precision}"] = (fast, seed + 1)
@@ -215,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--threads", type=int, default=2, help="CPU threads (torch.set_num_threads)")
-    parser.add_argument("--updates", type=int, default=100, help="timed fast updates per round (the reference runs a third)")
+    parser.add_argument("--updates", type=int, default=100, help="timed fast updates per round (reference: a third)")
     parser.add_argument("--rounds", type=int, default=15, help="alternating timing rounds (medians are reported)")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--hidden-dim", type=int, default=256)
@@ -223,8 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--act-dim", type=int, default=4)
     parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"])
     parser.add_argument("--compile", default="auto", choices=["auto", "always", "never"], help="IQLConfig.compile")
+    parser.add_argument("--clock", default="wall", choices=list(CLOCKS), help="wall time or the process's CPU time")
+    parser.add_argument("--against", metavar="IQL_PY", help="time this tree's FastIQL against another iql.py's")
     parser.add_argument("--json", action="store_true", help="print one JSON line")
-    parser.add_argument("--compare-learning", type=int, metavar="N", default=0, help="compare loss curves over N updates")
+    parser.add_argument("--compare-learning", type=int, metavar="N", default=0, help="compare N updates' loss curves")
     parser.add_argument("--task", default="drawer-open", help="Metaworld task of --compare-learning")
     parser.add_argument("--episodes", type=int, default=20, help="dataset episodes of --compare-learning")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate the --compare-learning policies")
@@ -236,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             print(json.dumps(report))
             return 0
-        print(f"{report['transitions']} transitions of {args.task}; losses averaged over windows of {report['window']} updates")
+        window = report["window"]
+        print(f"{report['transitions']} transitions of {args.task}; losses averaged over windows of {window} updates")
         names = list(report["curves"])
         for loss in LOSS_NAMES:
             print(f"\n{loss:>10s} " + " ".join(f"{n:>16s}" for n in names))
@@ -249,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:>24s}: " + ", ".join(f"{k} {mean_dev[k]:.2%} / {max_dev[k]:.2%}" for k in LOSS_NAMES))
         print("seconds: " + ", ".join(f"{n} {t:.1f}" for n, t in report["seconds"].items()))
         if "eval" in report:
-            print(f"final policy scores ({args.eval_episodes} episodes): " + ", ".join(f"{n} {v:.1f}" for n, v in report["eval"].items()))
+            scores = ", ".join(f"{n} {v:.1f}" for n, v in report["eval"].items())
+            print(f"final policy scores ({args.eval_episodes} episodes): {scores}")
         return 0
 
     device = torch.device(args.device)
@@ -259,17 +354,31 @@ def main(argv: list[str] | None = None) -> int:
     config = IQLConfig(
         batch_size=args.batch_size, hidden_dim=args.hidden_dim, matmul_precision=args.precision, compile=args.compile
     )
-    result = measure_throughput(device, config, args.obs_dim, args.act_dim, args.updates, args.rounds)
+    unit = "updates/s" if args.clock == "wall" else "updates/CPU-s"
+    header = f"IQL update ({args.obs_dim}+{args.act_dim} dims, 2x{args.hidden_dim} MLPs, batch {args.batch_size})"
+    sizes = (args.obs_dim, args.act_dim, args.updates, args.rounds)
+    if args.against:
+        result = measure_against(load_baseline(args.against), device, config, *sizes, clock=args.clock)
+        if args.json:
+            print(json.dumps(result))
+            return 0
+        print(f"{header} on {result['device']}, {result['threads']} threads, {result['matmul_dtype']} hidden matmuls")
+        print(f"  this tree's FastIQL:     {result['updates_per_s']:8.1f} {unit}")
+        print(f"  baseline's ({args.against}): {result['baseline_updates_per_s']:8.1f} {unit}")
+        print(
+            f"  this / baseline: {result['ratio']:.3f} (median of {result['rounds']} alternating rounds; "
+            f"range {result['ratio_min']:.3f}-{result['ratio_max']:.3f})"
+        )
+        return 0
+    result = measure_throughput(device, config, *sizes, clock=args.clock)
     if args.json:
         print(json.dumps(result))
         return 0
-    print(
-        f"IQL update ({args.obs_dim}+{args.act_dim} dims, 2x{args.hidden_dim} MLPs, batch {args.batch_size}) "
-        f"on {result['device']}, {result['threads']} threads"
-    )
+    print(f"{header} on {result['device']}, {result['threads']} threads")
     compiled = "compiled losses" if result["compiled_losses"] else "eager losses"
-    print(f"  train_iql (FastIQL, {result['matmul_dtype']} hidden matmuls, {compiled}): {result['updates_per_s']:8.1f} updates/s")
-    print(f"  plain PyTorch reference (CORL): {result['reference_updates_per_s']:8.1f} updates/s")
+    fast = f"FastIQL, {result['matmul_dtype']} hidden matmuls, {compiled}"
+    print(f"  train_iql ({fast}): {result['updates_per_s']:8.1f} {unit}")
+    print(f"  plain PyTorch reference (CORL): {result['reference_updates_per_s']:8.1f} {unit}")
     print(
         f"  speed-up: {result['ratio']:.2f}x (median of {result['rounds']} rounds; "
         f"range {result['ratio_min']:.2f}-{result['ratio_max']:.2f}); first update {result['first_update_s']:.1f} s"

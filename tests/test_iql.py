@@ -1,4 +1,5 @@
-"""IQL: the loss functions, the fast update against the plain CORL one, and the training loop."""
+"""IQL: the loss functions, the stacked and fast updates against the plain CORL one, the fast
+learner's initialisation and precision, the training loop and its exact resume."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import clarify.nets.precision
 from clarify.errors import ClarifyError
 from clarify.policy.iql import (
     LOSS_NAMES,
@@ -15,15 +17,17 @@ from clarify.policy.iql import (
     IQLConfig,
     IQLPolicy,
     ReferenceIQL,
+    StackedIQL,
     TransitionSampler,
+    _FusedAdam,
     advantage_weights,
     awr_actor_loss,
     deterministic_bc_loss,
     expectile_loss,
     gaussian_bc_loss,
-    iql_head_losses,
+    iql_losses,
+    make_learner,
     pack_transitions,
-    resolve_matmul_dtype,
     state_normalizer,
     train_iql,
     twin_q_loss,
@@ -77,39 +81,7 @@ def test_state_normalizer_adds_eps_to_std():
     assert std.tolist() == pytest.approx([1.001, 0.001])
 
 
-@pytest.mark.parametrize("gaussian", [True, False])
-def test_head_losses_match_the_pure_losses_and_autograd(gaussian):
-    g = torch.Generator().manual_seed(0)
-    A, B = ACT_DIM, 32
-    heads = torch.randn(7, A, B, generator=g).requires_grad_()
-    rewards, not_done = torch.rand(B, generator=g), (torch.rand(B, generator=g) > 0.2).float()
-    actions = torch.rand(A, B, generator=g) * 2 - 1
-    log_std = torch.tensor([0.0, -0.5, 0.3]) if gaussian else None
-    kw = dict(expectile=0.7, beta=3.0, discount=0.99, exp_adv_max=100.0)
-    losses, grad_heads, grad_log_std = iql_head_losses(heads.detach(), rewards, not_done, actions, log_std, **kw)
-
-    # The same losses from the pure functions, and autograd through them.
-    log_std_param = log_std.clone().requires_grad_() if gaussian else None
-    q, v, next_v, mean = heads[:4, 0], heads[4, 0], heads[6, 0], torch.tanh(heads[5])
-    advantage = torch.minimum(q[0], q[1]).detach() - v  # the target critics get no gradient
-    value_loss = expectile_loss(advantage, 0.7)
-    q_loss = twin_q_loss(q[2], q[3], rewards + 0.99 * not_done * next_v.detach())
-    weights = advantage_weights(advantage, 3.0, 100.0)
-    bc = gaussian_bc_loss(mean.t(), log_std_param, actions.t()) if gaussian else deterministic_bc_loss(mean.t(), actions.t())
-    actor_loss = awr_actor_loss(weights, bc)
-    expected = torch.stack([value_loss, q_loss, actor_loss])
-    torch.testing.assert_close(losses, expected.detach(), rtol=1e-5, atol=1e-6)
-    expected.sum().backward()
-    trained = heads.grad[2:6]  # q1, q2, value, actor
-    torch.testing.assert_close(grad_heads, trained, rtol=1e-5, atol=1e-7)
-    assert not heads.grad[[0, 1, 6]].any()  # targets and V(s') get no gradient
-    if gaussian:
-        torch.testing.assert_close(grad_log_std, log_std_param.grad, rtol=1e-5, atol=1e-7)
-    else:
-        assert grad_log_std is None
-
-
-# ---- the fast update against the plain one -------------------------------------------------------
+# ---- the stacked and fast updates against the plain one ------------------------------------------
 
 
 def _batch(batch_size: int = 64, seed: int = 0) -> torch.Tensor:
@@ -122,11 +94,11 @@ def _batch(batch_size: int = 64, seed: int = 0) -> torch.Tensor:
     return pack_transitions(obs, actions, rewards, next_obs, terminals)
 
 
-def _pair(config: IQLConfig, seed: int = 1) -> tuple[ReferenceIQL, FastIQL]:
+def _pair(config: IQLConfig, implementation: str = "fast", seed: int = 1) -> tuple[ReferenceIQL, StackedIQL]:
     reference = ReferenceIQL(OBS_DIM, ACT_DIM, config, seed=seed)
-    fast = FastIQL(OBS_DIM, ACT_DIM, config)
-    fast.load_reference(reference)
-    return reference, fast
+    learner = make_learner(OBS_DIM, ACT_DIM, config, implementation=implementation)
+    learner.load_reference(reference)
+    return reference, learner
 
 
 def _reference_gradients(reference: ReferenceIQL, batch: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -150,7 +122,7 @@ def _reference_gradients(reference: ReferenceIQL, batch: torch.Tensor) -> tuple[
 
 
 _NETS = {2: lambda r: r.qf.q1, 3: lambda r: r.qf.q2, 4: lambda r: r.vf.v, 5: lambda r: r.actor.net}
-"""FastIQL's trained slots and the reference network each one holds."""
+"""The stacked learners' trained slots and the reference network each one holds."""
 
 
 def _named(reference: ReferenceIQL, grad: bool = False) -> dict[str, torch.Tensor]:
@@ -166,64 +138,122 @@ def _named(reference: ReferenceIQL, grad: bool = False) -> dict[str, torch.Tenso
     return out
 
 
-def _fast_named(fast: FastIQL, source: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """FastIQL's parameters or gradients (``source`` = fast.params or fast.grads) under the same
+def _stacked_named(learner: StackedIQL, source: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A stacked learner's parameters or gradients (``source`` = .params or .grads) under the same
     names: each layer is [weight | bias column]; heads [slot, A, H + 1] use row 0 for Q and V."""
-    out, L = {}, fast.config.n_hidden
+    out, L = {}, learner.config.n_hidden
     for slot in _NETS:
         layers = [source[f"w{i}"][slot] for i in range(L)]
         layers.append(source["heads"][slot] if slot == 5 else source["heads"][slot, :1])
         for i, layer in enumerate(layers):
             in_features = OBS_DIM if (i == 0 and slot >= 4) else layer.shape[1] - 1
             out[f"{slot}.w{i}"], out[f"{slot}.b{i}"] = layer[:, :in_features], layer[:, -1]
-    if fast.config.actor == "gaussian":
+    if learner.config.actor == "gaussian":
         out["log_std"] = source["log_std"]
     return out
+
+
+def test_iql_losses_on_the_reference_networks_are_corls_losses():
+    """``iql_losses`` fed the reference networks' outputs, laid out as the stacked slots, gives
+    the losses of CORL's three sequential steps."""
+    config = IQLConfig(hidden_dim=32)
+    reference = ReferenceIQL(OBS_DIM, ACT_DIM, config, seed=1)
+    batch = _batch()
+    x, x_next, rewards, not_done = unpack_transitions(batch, OBS_DIM, ACT_DIM)
+    obs, actions, next_obs = x[:, :OBS_DIM], x[:, OBS_DIM : OBS_DIM + ACT_DIM], x_next[:, :OBS_DIM]
+    with torch.no_grad():
+        scalars = [*reference.q_target.both(obs, actions), *reference.qf.both(obs, actions), reference.vf(obs)]
+        outputs = torch.zeros(7, ACT_DIM, len(batch))
+        for slot, value in enumerate(scalars):
+            outputs[slot, 0] = value
+        outputs[5] = torch.atanh(reference.actor(obs).clamp(-1 + 1e-6, 1 - 1e-6)).t()
+        outputs[6, 0] = reference.vf(next_obs)
+        kw = {k: getattr(config, k) for k in ("expectile", "beta", "discount", "exp_adv_max")}
+        losses = torch.stack(iql_losses(outputs, reference.actor.log_std, rewards, not_done, actions, **kw))
+    torch.testing.assert_close(losses, reference.update(batch), rtol=1e-5, atol=1e-5)
+
+
+_EXACT = dict(matmul_precision="float32", compile="never")
+_CONFIGS = [
+    IQLConfig(hidden_dim=32, **_EXACT),
+    IQLConfig(hidden_dim=32, actor="deterministic", **_EXACT),
+    IQLConfig(hidden_dim=16, n_hidden=1, **_EXACT),
+    IQLConfig(hidden_dim=16, n_hidden=3, beta=10.0, **_EXACT),
+]
+_IDS = ["gaussian", "deterministic", "one-hidden", "three-hidden"]
+
+
+@pytest.mark.parametrize("implementation", ["fast", "stacked"])
+@pytest.mark.parametrize("config", _CONFIGS, ids=_IDS)
+def test_gradients_equal_autograd_of_the_reference(config, implementation):
+    reference, learner = _pair(config, implementation)
+    batch = _batch()
+    ref_losses, ref_grads = _reference_gradients(reference, batch)
+    losses = learner.compute_gradients(batch)
+    torch.testing.assert_close(losses, ref_losses, rtol=1e-5, atol=1e-6)
+    grads = _stacked_named(learner, learner.grads)
+    assert set(grads) == set(ref_grads)
+    for name, expected in ref_grads.items():
+        torch.testing.assert_close(grads[name], expected, rtol=1e-4, atol=1e-6, msg=f"gradient of {name}")
+    # V and the actor must not depend on the action: their action-column gradients stay zero,
+    # and so do the unused rows of the one-output heads.
+    assert not learner.grads["w0"][4:6, :, OBS_DIM : OBS_DIM + ACT_DIM].any()
+    assert not learner.grads["heads"][2:5, 1:].any()
 
 
 @pytest.mark.parametrize(
     "config",
     [
-        IQLConfig(hidden_dim=32, matmul_precision="float32", compile="never"),
-        IQLConfig(hidden_dim=32, matmul_precision="float32", compile="never", actor="deterministic"),
-        IQLConfig(hidden_dim=16, n_hidden=1, matmul_precision="float32", compile="never"),
-        IQLConfig(hidden_dim=16, n_hidden=3, matmul_precision="float32", compile="never", beta=10.0),
+        IQLConfig(hidden_dim=32, num_updates=10, **_EXACT),
+        IQLConfig(hidden_dim=32, num_updates=10, value_lr=1e-3, **_EXACT),
     ],
-    ids=["gaussian", "deterministic", "one-hidden", "three-hidden"],
+    ids=["shared-critic-value-group", "own-value-group"],
 )
-def test_fast_gradients_equal_autograd_of_the_reference(config):
-    reference, fast = _pair(config)
-    batch = _batch()
-    ref_losses, ref_grads = _reference_gradients(reference, batch)
-    fast_losses = fast.compute_gradients(batch)
-    torch.testing.assert_close(fast_losses, ref_losses, rtol=1e-5, atol=1e-6)
-    fast_grads = _fast_named(fast, fast.grads)
-    assert set(fast_grads) == set(ref_grads)
-    for name, expected in ref_grads.items():
-        torch.testing.assert_close(fast_grads[name], expected, rtol=1e-4, atol=1e-6, msg=f"gradient of {name}")
-    # V and the actor must not depend on the action: their action-column gradients stay zero,
-    # and so do the unused rows of the one-output heads.
-    assert not fast.grads["w0"][4:6, :, OBS_DIM : OBS_DIM + ACT_DIM].any()
-    assert not fast.grads["heads"][2:5, 1:].any()
-
-
-def test_fast_steps_equal_reference_steps():
-    config = IQLConfig(hidden_dim=32, matmul_precision="float32", num_updates=10)
-    reference, fast = _pair(config)
+def test_stacked_and_fast_steps_equal_reference_steps(config):
+    reference, fast = _pair(config, "fast")
+    stacked = make_learner(OBS_DIM, ACT_DIM, config, implementation="stacked")
+    stacked.load_reference(reference)
     for step in range(5):
         batch = _batch(seed=step)
         ref_losses = reference.update(batch)
-        fast_losses = fast.update(batch)
-        torch.testing.assert_close(fast_losses, ref_losses, rtol=1e-4, atol=1e-6)
-    ref_params, fast_params = _named(reference), _fast_named(fast, fast.params)
-    for name, expected in ref_params.items():
-        torch.testing.assert_close(fast_params[name], expected, rtol=1e-4, atol=1e-5, msg=f"parameter {name}")
-    # Polyak targets moved the same way, and the actor's learning rate followed the cosine schedule.
-    ref_target = [m for m in reference.q_target.q1 if isinstance(m, torch.nn.Linear)][0]
-    torch.testing.assert_close(fast.params["w0"][0, :, :-1], ref_target.weight, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(fast.params["w0"][0, :, -1], ref_target.bias, rtol=1e-4, atol=1e-5)
-    assert fast.optimizer.groups[-1]["lr"] == pytest.approx(reference.actor_optimizer.param_groups[0]["lr"])
-    assert fast.optimizer.groups[0]["lr"] == pytest.approx(config.critic_lr)
+        torch.testing.assert_close(stacked.update(batch), ref_losses, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(fast.update(batch), ref_losses, rtol=1e-4, atol=1e-6)
+    ref_params = _named(reference)
+    for learner in (stacked, fast):
+        params = _stacked_named(learner, learner.params)
+        for name, expected in ref_params.items():
+            torch.testing.assert_close(params[name], expected, rtol=1e-4, atol=1e-5, msg=f"parameter {name}")
+        # Polyak targets moved the same way, and the actor's learning rate followed the cosine schedule.
+        ref_target = [m for m in reference.q_target.q1 if isinstance(m, torch.nn.Linear)][0]
+        torch.testing.assert_close(learner.params["w0"][0, :, :-1], ref_target.weight, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(learner.params["w0"][0, :, -1], ref_target.bias, rtol=1e-4, atol=1e-5)
+        actor_lr = reference.actor_optimizer.param_groups[0]["lr"]
+        assert learner.optimizer.param_groups[-1]["lr"] == pytest.approx(actor_lr)
+        assert learner.optimizer.param_groups[0]["lr"] == pytest.approx(config.critic_lr)
+    # The hand-written path and autograd on the same stacked networks agree far more tightly.
+    for name, value in fast.params.items():
+        torch.testing.assert_close(value, stacked.params[name], rtol=1e-5, atol=1e-7, msg=name)
+
+
+@pytest.mark.parametrize("direct", [True, False], ids=["private-kernel", "functional-adam"])
+def test_fast_adam_equals_torch_optim_adam(direct):
+    """The fast learner's Adam takes torch.optim.Adam's steps, whether it calls the fused kernel
+    directly (the torch versions of DIRECT_FUSED_ADAM_TORCH) or through torch.optim.adam.adam."""
+    g = torch.Generator().manual_seed(0)
+    params = [torch.randn(3, 5, generator=g), torch.randn(4, generator=g)]
+    plain = [p.clone().requires_grad_() for p in params]
+    grads = [torch.zeros_like(p) for p in params]
+    fast = _FusedAdam([{"params": params, "grads": grads, "lr": 1e-2}], torch.device("cpu"), direct=direct)
+    torch_adam = torch.optim.Adam(plain, lr=1e-2)
+    for step in range(6):
+        for grad, p in zip(grads, plain):
+            grad.copy_(torch.randn(grad.shape, generator=g))
+            p.grad = grad.clone()
+        fast.param_groups[0]["lr"] = torch_adam.param_groups[0]["lr"] = 1e-2 / (step + 1)
+        fast.step()
+        torch_adam.step()
+        for a, b in zip(params, plain):
+            torch.testing.assert_close(a, b.detach(), rtol=1e-6, atol=1e-7)
 
 
 def test_forced_bf16_gradients_point_the_same_way():
@@ -233,14 +263,14 @@ def test_forced_bf16_gradients_point_the_same_way():
     _, ref_grads = _reference_gradients(reference, batch)
     fast.compute_gradients(batch)
     assert fast.matmul_dtype == torch.bfloat16
-    for name, grad in _fast_named(fast, fast.grads).items():
+    for name, grad in _stacked_named(fast, fast.grads).items():
         cosine = torch.nn.functional.cosine_similarity(grad.flatten(), ref_grads[name].flatten(), dim=0)
         assert cosine > 0.99, name
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_fast_gradients_equal_the_reference_on_cuda():
-    config = IQLConfig(hidden_dim=32, compile="never")  # auto precision: fp32 on CUDA
+    config = IQLConfig(hidden_dim=32, compile="never", matmul_precision="auto")  # auto: fp32 on CUDA
     reference = ReferenceIQL(OBS_DIM, ACT_DIM, config, seed=1, device="cuda")
     fast = FastIQL(OBS_DIM, ACT_DIM, config, device="cuda")
     fast.load_reference(reference)
@@ -248,7 +278,7 @@ def test_fast_gradients_equal_the_reference_on_cuda():
     batch = _batch().cuda()
     ref_losses, ref_grads = _reference_gradients(reference, batch)
     torch.testing.assert_close(fast.compute_gradients(batch), ref_losses, rtol=1e-4, atol=1e-5)
-    for name, grad in _fast_named(fast, fast.grads).items():
+    for name, grad in _stacked_named(fast, fast.grads).items():
         torch.testing.assert_close(grad, ref_grads[name], rtol=1e-3, atol=1e-5, msg=f"gradient of {name}")
     fast.update(batch)  # fused Adam and Polyak on CUDA
 
@@ -256,21 +286,78 @@ def test_fast_gradients_equal_the_reference_on_cuda():
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # raised inside torch.compile's imports
 def test_compiled_losses_give_the_same_update():
-    """The torch.compile'd loss kernel (used for long runs) matches the eager one."""
-    eager_config = IQLConfig(hidden_dim=32, matmul_precision="float32", compile="never")
-    reference, eager = _pair(eager_config)
+    """The torch.compile'd loss gradients (used for long runs) match the eager ones."""
+    reference, eager = _pair(IQLConfig(hidden_dim=32, **_EXACT))
     compiled = FastIQL(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, matmul_precision="float32", compile="always"))
     compiled.load_reference(reference)
     for step in range(3):
         batch = _batch(seed=step)
         torch.testing.assert_close(compiled.update(batch), eager.update(batch), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(compiled.flat, eager.flat, rtol=1e-4, atol=1e-6)
+    assert compiled._loss_gradients.compiled is not None  # it did not fall back to eager
+    for name, value in compiled.params.items():
+        torch.testing.assert_close(value, eager.params[name], rtol=1e-4, atol=1e-6, msg=name)
 
 
-def test_auto_precision_is_fp32_off_cpu_and_explicit_choices_are_kept():
-    assert resolve_matmul_dtype("auto", "cuda") == torch.float32
-    assert resolve_matmul_dtype("float32", "cpu") == torch.float32
-    assert resolve_matmul_dtype("bfloat16", "cpu") == torch.bfloat16
+# ---- the fast learner's own initialisation and precision ---------------------------------------
+
+
+def test_fast_learner_starts_as_corls_networks_would():
+    """Every network of FastIQL starts as nn.Linear's default init of the reference's layer shapes
+    (V and the actor have fan-in obs_dim: they never see the action), targets equal the critics."""
+    config = IQLConfig(hidden_dim=512)
+    global_state = torch.get_rng_state()
+    fast = make_learner(OBS_DIM, ACT_DIM, config, seed=0)
+    assert type(fast) is FastIQL and torch.equal(torch.get_rng_state(), global_state)
+    reference = ReferenceIQL(OBS_DIM, ACT_DIM, config, seed=0)
+    params, ref_params = _stacked_named(fast, fast.params), _named(reference)
+    assert {n: p.shape for n, p in params.items()} == {n: p.shape for n, p in ref_params.items()}
+    for name, value in params.items():
+        if name == "log_std":
+            assert not value.any()
+            continue
+        slot, layer = name.split(".")
+        bound = 1 / math.sqrt(ref_params[name.replace(".b", ".w")].shape[1])  # 1 / sqrt(fan_in)
+        assert value.abs().max() <= bound, name
+        if value.numel() >= 500:  # U(-bound, bound): the extremes are reached and the spread is right
+            assert value.abs().max() > 0.97 * bound, name
+            assert value.std().item() == pytest.approx(bound / math.sqrt(3), rel=0.05), name
+            assert value.std().item() == pytest.approx(ref_params[name].std().item(), rel=0.1), name
+    w0, heads = fast.params["w0"], fast.params["heads"]
+    assert not w0[4:6, :, OBS_DIM : OBS_DIM + ACT_DIM].any()  # V and the actor ignore the action
+    assert not heads[:5, 1:].any()  # the critic and value heads have one output
+    for name in ("w0", "w1", "heads"):
+        assert torch.equal(fast.params[name][0:2], fast.params[name][2:4])  # targets = critics
+    assert not torch.equal(w0[2], w0[3]) and not torch.equal(w0[4], w0[5])  # independent draws
+    same, other = make_learner(OBS_DIM, ACT_DIM, config, seed=0), make_learner(OBS_DIM, ACT_DIM, config, seed=1)
+    assert all(torch.equal(fast.params[k], same.params[k]) for k in fast.params)
+    assert not torch.equal(fast.params["w1"], other.params["w1"])
+
+
+def test_auto_precision_is_bf16_only_on_a_native_cpu_and_float32_is_exact(monkeypatch):
+    """``auto`` follows the project's one bf16 probe; ``float32`` computes exactly what autograd
+    computes on the same networks, even on a CPU with native bf16."""
+    batch = _batch()
+    for support in (None, "amx_bf16"):
+        monkeypatch.setattr(clarify.nets.precision, "cpu_bf16_support", lambda support=support: support)
+        auto = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, matmul_precision="auto", compile="never"))
+        exact = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, **_EXACT))
+        stacked = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, **_EXACT), implementation="stacked")
+        assert auto.matmul_dtype == (torch.float32 if support is None else torch.bfloat16)
+        assert exact.matmul_dtype == torch.float32
+        for learner in (auto, exact, stacked):
+            learner.compute_gradients(batch)
+        for name in exact.grads:
+            torch.testing.assert_close(exact.grads[name], stacked.grads[name], rtol=1e-5, atol=1e-7)
+        differs = any(not torch.equal(auto.grads[n], exact.grads[n]) for n in exact.grads)
+        assert differs == (support is not None), support
+
+
+def test_the_default_config_trains_in_float32_on_a_bf16_cpu(monkeypatch):
+    monkeypatch.setattr(clarify.nets.precision, "cpu_bf16_support", lambda: "amx_bf16")
+    config = IQLConfig(hidden_dim=16, batch_size=32, num_updates=3)
+    assert train_iql(**_toy_dataset(200), config=config, progress=False).matmul_dtype == "float32"
+    forced = IQLConfig(hidden_dim=16, batch_size=32, num_updates=3, matmul_precision="auto")
+    assert train_iql(**_toy_dataset(200), config=forced, progress=False).matmul_dtype == "bfloat16"
 
 
 # ---- training loop -------------------------------------------------------------------------------
@@ -283,7 +370,8 @@ def _toy_dataset(n: int = 2000, seed: int = 0) -> dict[str, np.ndarray]:
     actions = np.clip(np.tanh(obs[:, :ACT_DIM]) + 0.5 * rng.normal(size=(n, ACT_DIM)), -1, 1).astype(np.float32)
     rewards = (1.0 - np.abs(actions - np.tanh(obs[:, :ACT_DIM])).mean(1)).astype(np.float32)
     next_obs = (0.9 * obs + 0.1 * rng.normal(size=obs.shape)).astype(np.float32)
-    return dict(observations=obs, actions=actions, rewards=rewards, next_observations=next_obs, terminals=np.zeros(n, bool))
+    terminals = np.zeros(n, bool)
+    return dict(observations=obs, actions=actions, rewards=rewards, next_observations=next_obs, terminals=terminals)
 
 
 @pytest.mark.parametrize("actor", ["deterministic", "gaussian"])
@@ -327,29 +415,40 @@ def test_training_is_deterministic_for_a_seed_and_depends_on_it():
     np.testing.assert_array_equal(a.policy.act(obs), b.policy.act(obs))
 
 
-def test_policy_acts_on_raw_observations_with_normalisation_inside():
-    config = IQLConfig(hidden_dim=16, batch_size=32, num_updates=5)
+def test_policy_normalises_raw_observations_itself(tmp_path):
+    """Observations rescaled and shifted (x -> 50 x + 10) train the same policy, which acts on the
+    raw observations of its own dataset; the policy saves and loads with weights_only=True."""
+    config = IQLConfig(hidden_dim=16, batch_size=32, num_updates=20, state_norm_eps=0.0)
     data = _toy_dataset(300)
-    data["observations"] = data["observations"] * 50.0 + 10.0  # far from normalised
-    data["next_observations"] = data["next_observations"] * 50.0 + 10.0
-    result = train_iql(**data, config=config, progress=False)
-    policy = result.policy
-    obs = data["observations"][:4]
-    mean, std = state_normalizer(data["observations"], config.state_norm_eps)
-    h = torch.as_tensor((obs - mean) / std)
-    for i, (w, b) in enumerate(policy.layers):
-        h = h @ w.T + b
-        h = torch.relu(h) if i < len(policy.layers) - 1 else torch.tanh(h)
-    np.testing.assert_allclose(policy.act(obs), h.numpy(), rtol=1e-5, atol=1e-6)
-    assert policy.act(obs[0]).shape == (ACT_DIM,)
-    assert np.all(np.abs(policy.act(obs * 1e3)) <= 1.0)
-    restored = IQLPolicy.from_state_dict(policy.state_dict())
-    np.testing.assert_array_equal(restored.act(obs), policy.act(obs))
+    scaled = {**data, "observations": data["observations"] * 50.0 + 10.0}
+    scaled["next_observations"] = data["next_observations"] * 50.0 + 10.0
+    policy = train_iql(**data, config=config, progress=False).policy
+    scaled_policy = train_iql(**scaled, config=config, progress=False).policy
+    obs, scaled_obs = data["observations"][:64], scaled["observations"][:64]
+    np.testing.assert_allclose(scaled_policy.act(scaled_obs), policy.act(obs), atol=1e-4)
+    assert np.abs(scaled_policy.act(obs) - policy.act(obs)).max() > 0.01  # raw inputs really differ
+    assert scaled_policy.act(scaled_obs[0]).shape == (ACT_DIM,)
+    assert np.all(np.abs(scaled_policy.act(scaled_obs * 1e3)) <= 1.0)
+
+    torch.save(scaled_policy.state_dict(), tmp_path / "policy.pt")
+    restored = IQLPolicy.from_state_dict(torch.load(tmp_path / "policy.pt", weights_only=True))
+    np.testing.assert_array_equal(restored.act(scaled_obs), scaled_policy.act(scaled_obs))
+    with pytest.raises(ClarifyError, match="not an IQL policy"):
+        IQLPolicy.from_state_dict({"obs_mean": torch.zeros(OBS_DIM)})
 
 
-def test_reference_implementation_runs_through_train_iql():
+def test_a_live_policy_saves_only_the_actor():
+    """The policy of a running learner views the stacked networks; its state holds the actor only."""
+    learner = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32))
+    state = IQLPolicy(learner.actor_layers(), torch.zeros(OBS_DIM), torch.ones(OBS_DIM)).state_dict()
+    actor_size = (OBS_DIM + 1) * 32 + 33 * 32 + 33 * ACT_DIM + 2 * OBS_DIM
+    assert sum(t.untyped_storage().nbytes() for t in state.values()) == 4 * actor_size
+
+
+@pytest.mark.parametrize("implementation", ["fast", "stacked", "reference"])
+def test_implementations_run_through_train_iql(implementation):
     config = IQLConfig(hidden_dim=16, batch_size=32, num_updates=20, log_every=10)
-    result = train_iql(**_toy_dataset(300), config=config, progress=False, implementation="reference")
+    result = train_iql(**_toy_dataset(300), config=config, progress=False, implementation=implementation)
     assert len(result.loss_history) == 2 and all(np.isfinite(v) for v in result.losses.values())
 
 
@@ -370,3 +469,68 @@ def test_bad_inputs_raise_clarify_errors():
         train_iql(**{**data, "observations": bad}, config=IQLConfig(num_updates=1), progress=False)
     with pytest.raises(ClarifyError, match="expectile"):
         IQLConfig(expectile=1.5)
+
+
+# ---- resuming ------------------------------------------------------------------------------------
+
+
+def _assert_same(a, b, where="state"):
+    """Nested states equal bit for bit (tensors with torch.equal)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert set(a) == set(b), where
+        for key in a:
+            _assert_same(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+_RESUME_CONFIG = IQLConfig(hidden_dim=32, batch_size=64, num_updates=40, eval_every=10, log_every=7, compile="never")
+
+
+def _resume_run(implementation, **kwargs):
+    data = _toy_dataset(500)
+    probe = data["observations"][:8]
+    states: list[dict] = []
+    evals: list[int] = []
+    result = train_iql(
+        **data, config=kwargs.pop("config", _RESUME_CONFIG), seed=5, progress=False, implementation=implementation,
+        evaluate=lambda act, step: float(act(probe).sum()),  # depends on every actor parameter
+        on_eval=lambda step, score, losses: evals.append(step), on_checkpoint=states.append, **kwargs,
+    )
+    return result, states, evals
+
+
+@pytest.mark.parametrize("implementation", ["fast", "stacked", "reference"])
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, implementation):
+    full, states, evals = _resume_run(implementation)
+    assert [s["step"] for s in states] == [10, 20, 30, 40] and evals == [10, 20, 30, 40]
+    torch.save(states[1], tmp_path / "iql.pt")
+    halfway = torch.load(tmp_path / "iql.pt", weights_only=True)  # plain tensors, dicts and lists only
+
+    resumed, resumed_states, resumed_evals = _resume_run(implementation, resume=halfway)
+    assert resumed_evals == [30, 40]  # evaluations before the resume point are not re-issued
+    assert resumed.resumed_from == 20
+    assert resumed.curve == full.curve and len(full.curve) == 4
+    assert resumed.loss_history == full.loss_history and resumed.losses == full.losses
+    _assert_same(resumed.policy.state_dict(), full.policy.state_dict(), "policy")
+    _assert_same(resumed_states[-1], states[-1])  # networks, targets, optimisers, sampler, logs
+
+
+def test_resuming_a_finished_run_trains_nothing_and_other_runs_are_refused():
+    full, states, _ = _resume_run("fast")
+    again, _, evals = _resume_run("fast", resume=states[-1])
+    assert evals == [] and again.curve == full.curve
+    _assert_same(again.policy.state_dict(), full.policy.state_dict())
+    other_config = IQLConfig(**{**_RESUME_CONFIG.__dict__, "beta": 1.0})
+    with pytest.raises(ClarifyError, match="iql.beta"):
+        _resume_run("fast", resume=states[0], config=other_config)
+    with pytest.raises(ClarifyError, match="implementation"):
+        _resume_run("stacked", resume=states[0])
+    with pytest.raises(ClarifyError, match="not an IQL checkpoint"):
+        _resume_run("fast", resume={"step": 10})

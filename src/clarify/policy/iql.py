@@ -7,39 +7,43 @@ IQL learns three things from a fixed dataset of transitions (s, a, r, s', done):
 * a policy, by advantage-weighted regression (AWR): behaviour cloning weighted by
   exp(beta (Q'(s, a) - V(s))), clamped at 100.
 
-``train_iql`` is the entry point. This module holds two implementations of the same update:
+``train_iql`` is the entry point (and resumes from the states it hands to ``on_checkpoint``).
+The losses are written once, forward only: the pure functions below, composed by ``iql_losses``.
+Three implementations run the same update:
 
 ``ReferenceIQL``
-    The conventional one, a port of CORL's ``algorithms/offline/iql.py``: one ``nn.Module`` per
-    network, three Adam optimisers, autograd in eager mode. It is the specification; the tests and
-    ``benchmarks/iql_throughput.py`` compare the fast one against it.
+    A port of CORL's ``algorithms/offline/iql.py``: one ``nn.Module`` per network, three Adam
+    optimisers, autograd in eager mode. It is the specification the other two are tested against.
+
+``StackedIQL``
+    The six networks (target Q1, Q2, Q1, Q2, V, actor) stacked in one ``clarify.nets.StackedMLP``,
+    ``iql_losses`` differentiated by autograd, ``torch.optim.Adam``. This is where a new IQL-family
+    loss is developed: it is an edit of ``iql_losses`` and nothing else, and ``FastIQL`` follows.
 
 ``FastIQL``
-    What ``train_iql`` uses: the same step, computed with far fewer and larger operations.
+    What ``train_iql`` uses: StackedIQL's step with far fewer and larger operations.
 
     1. One forward pass gives all three losses. This is exactly CORL's order, not an
        approximation: its V step reads the target critic, its Q step reads V(s') computed *before*
        the V step, and its actor reads the advantage from that same pre-update V, so no loss sees
        a network updated earlier in the same step.
-    2. The six networks (target Q1, Q2, Q1, Q2, V, actor) are stacked: each hidden layer of all
-       six is one [6, H, in + 1] tensor and one matmul. V and the actor read [s, a] too, through
-       first-layer weights on the action columns that are zero and stay zero (their gradient is
-       masked), so they compute exactly V(s) and pi(s); a seventh matmul slot evaluates V on s'.
-       Each layer's bias is its weight's last column and activations carry a row of ones, so
-       weight gradients include the bias gradients. Activations are feature-major
-       ([slot, feature, batch]) so no matmul operand needs a hidden copy.
-    3. The backward pass is written by hand (a ReLU MLP's gradients are a few matmuls), without
-       autograd; the tests check it against autograd on the reference.
-    4. The losses and their gradients w.r.t. the network outputs are one small pure function
-       (``iql_head_losses``), compiled with ``torch.compile`` for long runs (``IQLConfig.compile``).
-    5. The update runs under ``torch.inference_mode``; per-step buffers are allocated once (on CPU,
-       fresh large allocations cost page faults at every step); Adam is the fused kernel called once
-       per parameter group (CORL's three optimisers; critic and value share a call when their
-       learning rates are equal); the Polyak update is one ``_foreach_lerp_``.
-    6. On CPUs with native bf16 dot products (AVX-512-BF16 or AMX-BF16, detected at run time) the
-       hidden-layer matmuls run in bf16 with fp32 accumulation; master weights, output layers,
-       losses, gradients handed to Adam and Adam stay fp32 (``IQLConfig.matmul_precision``). On
-       CUDA and other CPUs everything is fp32.
+    2. Each hidden layer of all six networks is one [6, H, in + 1] tensor and one matmul. V and the
+       actor read [s, a] too, through first-layer weights on the action columns that are zero and
+       stay zero (their gradient is masked), so they compute exactly V(s) and pi(s); a seventh
+       matmul slot evaluates V on s'.
+    3. The networks' forward and backward are ``clarify.nets.stacked.ManualPass`` (hand-written, no
+       autograd; gradcheck'd in tests/test_stacked.py). The gradients of the losses w.r.t. the
+       network outputs come from ``torch.func.grad_and_value`` of ``iql_losses``, compiled with
+       ``torch.compile`` for long runs (``IQLConfig.compile``): no loss gradient is derived by hand.
+    4. The update runs under ``torch.inference_mode``; per-step buffers are allocated once (on CPU,
+       fresh large allocations cost page faults at every step); Adam is PyTorch's fused kernel
+       through the functional ``torch.optim.adam.adam``, called once per parameter group (CORL's
+       three optimisers; critic and value share a call when their learning rates are equal); the
+       Polyak update is one ``_foreach_lerp_``.
+    5. With ``IQLConfig.matmul_precision="auto"`` on a CPU with native bf16 dot products
+       (AVX-512-BF16 or AMX-BF16, ``clarify.nets.precision``) the hidden-layer matmuls run in bf16
+       with fp32 accumulation; master weights, output layers, losses, gradients handed to Adam and
+       Adam stay fp32. ``float32`` (the paper profile's default) computes everything in fp32.
 
 The only differences from CORL are numerical: summation order, bf16 rounding in the hidden
 layers where it is enabled, and the actor's cosine learning-rate schedule in closed form.
@@ -56,15 +60,35 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.optim.adam import adam as functional_adam
 
-from clarify.errors import ClarifyError
 from clarify.configs import IQLConfig
+from clarify.errors import ClarifyError
+from clarify.nets.normalize import state_normalizer
+from clarify.nets.precision import resolve_matmul_dtype
+from clarify.nets.stacked import ManualPass, StackedMLP
+
+__all__ = [
+    "FastIQL",
+    "IQLConfig",
+    "IQLPolicy",
+    "IQLResult",
+    "ReferenceIQL",
+    "StackedIQL",
+    "TransitionSampler",
+    "iql_losses",
+    "make_learner",
+    "pack_transitions",
+    "resolve_matmul_dtype",
+    "state_normalizer",
+    "train_iql",
+]
 
 LOG_STD_MIN = -20.0
 """Lower clamp of the Gaussian actor's log standard deviation (CORL)."""
@@ -73,7 +97,7 @@ LOG_STD_MAX = 2.0
 
 
 # ----------------------------------------------------------------------------------------------
-# The losses as small pure functions: CORL's (used by the reference), and the fast path's kernel.
+# The losses, forward only: CORL's pure functions, and their composition on the stacked outputs.
 # ----------------------------------------------------------------------------------------------
 
 
@@ -96,7 +120,8 @@ def advantage_weights(advantage: torch.Tensor, beta: float, max_weight: float) -
 def gaussian_bc_loss(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """Per-sample negative log-likelihood of ``actions`` under N(mean, exp(clamped log_std))."""
     std = torch.exp(log_std.clamp(LOG_STD_MIN, LOG_STD_MAX))
-    return -torch.distributions.Normal(mean, std).log_prob(actions).sum(-1)
+    # validate_args=False: the check is a data-dependent branch that torch.compile cannot trace.
+    return -torch.distributions.Normal(mean, std, validate_args=False).log_prob(actions).sum(-1)
 
 
 def deterministic_bc_loss(mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -112,105 +137,70 @@ def awr_actor_loss(weights: torch.Tensor, bc_losses: torch.Tensor) -> torch.Tens
 LOSS_NAMES = ("value_loss", "q_loss", "actor_loss")
 """Order of the losses in the tensor each ``update`` returns."""
 
+SLOTS = ("q1_target", "q2_target", "q1", "q2", "value", "actor", "next_value")
+"""The output slots of the stacked networks, in order: the six networks on (s, a) (V and the actor
+ignore a), then the value network again on s'. The first six are the stacks of ``StackedIQL.net``."""
+Q1_TARGET, Q2_TARGET, Q1, Q2, VALUE, ACTOR, NEXT_VALUE = range(len(SLOTS))
+NETWORKS = 6
+"""Stacked networks (the slots before ``NEXT_VALUE``)."""
+TRAINED = slice(Q1, ACTOR + 1)
+"""The networks Adam updates: q1, q2, value, actor (the targets move only by Polyak averaging)."""
 
-def iql_head_losses(
-    heads: torch.Tensor,
+
+def iql_losses(
+    outputs: torch.Tensor,
+    log_std: torch.Tensor | None,
     rewards: torch.Tensor,
     not_done: torch.Tensor,
     actions: torch.Tensor,
-    log_std: torch.Tensor | None,
     *,
     expectile: float,
     beta: float,
     discount: float,
     exp_adv_max: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """The three IQL losses from the networks' outputs, with their gradients w.r.t. those outputs.
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(value_loss, q_loss, actor_loss) of one IQL step, from the networks' outputs (forward only).
 
-    ``heads`` [7, A, B] holds, per slot of ``FastIQL``, the output layer's values for a batch of B:
-    target Q1, target Q2, Q1, Q2, V(s) (row 0 each), the actor's pre-tanh mean (A rows) and V(s')
-    (row 0). ``actions`` is [A, B]; ``log_std`` [A] is the Gaussian actor's (None: deterministic).
-    Returns (value_loss, q_loss, actor_loss), the gradient [4, A, B] w.r.t. the heads of Q1, Q2,
-    V and the actor (zero rows beyond the first for the scalar heads), and d actor_loss / d log_std.
-    The losses are exactly ``expectile_loss``, ``twin_q_loss`` and ``awr_actor_loss``.
+    ``outputs`` [7, A, B] holds the output layer of every slot in ``SLOTS`` for a batch of B,
+    feature-major: the critics' and values' outputs in row 0, the actor's pre-tanh mean in all A
+    rows. ``actions`` is [B, A]; ``log_std`` [A] is the Gaussian actor's (None: deterministic).
+    Gradients flow as in CORL: none into the target critics, V(s') or the advantage weights.
+    ``StackedIQL`` differentiates this by autograd and ``FastIQL`` by ``torch.func``.
     """
-    B = heads.shape[-1]
-    q, v, next_v = heads[:4, 0], heads[4, 0], heads[6, 0]
-    mean = torch.tanh(heads[5])
-
-    advantage = torch.minimum(q[0], q[1]) - v  # Q'(s, a) - V(s)
-    expectile_weight = torch.where(advantage < 0, 1.0 - expectile, expectile)
-    value_loss = torch.mean(expectile_weight * advantage.square())
-    grad_v = expectile_weight * advantage * (-2.0 / B)
-
-    q_error = q[2:4] - (rewards + discount * not_done * next_v)  # [2, B]
-    q_loss = q_error.square().mean()  # = (MSE(q1) + MSE(q2)) / 2
-    grad_q = q_error / B
-
-    weights = torch.exp(beta * advantage).clamp(max=exp_adv_max)  # no gradient flows into A
-    diff = mean - actions
-    if log_std is not None:
-        clamped = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        inv_var = torch.exp(-2.0 * clamped).unsqueeze(1)
-        z2 = diff.square() * inv_var  # ((a - mean) / std)^2
-        nll = 0.5 * z2.sum(0) + clamped.sum() + 0.5 * mean.shape[0] * math.log(2 * math.pi)
-        actor_loss = torch.mean(weights * nll)
-        grad_mean = diff * inv_var * (weights / B)
-        # d/d log_std_j = mean_b w_b (1 - z2_jb); no gradient where the clamp is active
-        grad_log_std = (weights.sum() - (z2 * weights).sum(1)) / B * (clamped == log_std)
-    else:
-        actor_loss = torch.mean(weights * diff.square().sum(0))
-        grad_mean = diff * (weights * (2.0 / B))
-        grad_log_std = None
-    grad_actor = grad_mean * (1.0 - mean.square())  # through the tanh
-
-    scalar_grads = torch.stack([grad_q[0], grad_q[1], grad_v]).unsqueeze(1)  # [3, 1, B]
-    scalar_grads = F.pad(scalar_grads, (0, 0, 0, heads.shape[1] - 1))  # rows 1: of scalar heads: 0
-    grad_heads = torch.cat([scalar_grads, grad_actor.unsqueeze(0)])
-    return torch.stack([value_loss, q_loss, actor_loss]), grad_heads, grad_log_std
+    q1_target, q2_target, q1, q2, value = outputs[:ACTOR, 0]
+    next_value = outputs[NEXT_VALUE, 0]
+    advantage = torch.minimum(q1_target, q2_target).detach() - value
+    value_loss = expectile_loss(advantage, expectile)
+    q_loss = twin_q_loss(q1, q2, rewards + not_done * discount * next_value.detach())
+    weights = advantage_weights(advantage, beta, exp_adv_max)
+    mean = torch.tanh(outputs[ACTOR]).t()
+    bc = deterministic_bc_loss(mean, actions) if log_std is None else gaussian_bc_loss(mean, log_std, actions)
+    return value_loss, q_loss, awr_actor_loss(weights, bc)
 
 
-def state_normalizer(observations: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
-    """Dataset mean and std + eps per state dimension (CORL's ``compute_mean_std``)."""
-    observations = np.asarray(observations, dtype=np.float64)
-    return observations.mean(0).astype(np.float32), (observations.std(0) + eps).astype(np.float32)
-
-
-def bf16_matmul_is_native() -> bool:
-    """Whether this CPU has native bf16 dot products (AVX-512-BF16 or AMX-BF16) usable by oneDNN."""
-    try:
-        capability = torch.backends.cpu.get_cpu_capability()  # "AVX512", "AVX2", ...
-        flags = torch._C._cpu._get_cpu_capability()  # per-feature dict, e.g. {"avx512_bf16": True}
-        return (
-            torch.backends.mkldnn.is_available()
-            and capability.startswith("AVX512")
-            and bool(flags.get("avx512_bf16") or flags.get("amx_bf16"))
-        )
-    except (AttributeError, RuntimeError):  # an older or unusual build: stay in fp32
-        return False
-
-
-def resolve_matmul_dtype(precision: str, device: torch.device | str) -> torch.dtype:
-    """The hidden-layer matmul dtype of ``FastIQL`` for ``IQLConfig.matmul_precision``."""
-    device = torch.device(device)
-    if precision == "float32":
-        return torch.float32
-    if precision == "bfloat16":
-        return torch.bfloat16
-    return torch.bfloat16 if device.type == "cpu" and bf16_matmul_is_native() else torch.float32
+def summed_iql_losses(*args: Any, **kwargs: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sum of ``iql_losses`` (what is differentiated: the three losses share no parameters, so
+    each network's gradient is its own loss's) and the three losses stacked."""
+    losses = torch.stack(iql_losses(*args, **kwargs))
+    return losses.sum(), losses
 
 
 def pack_transitions(
-    observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_observations: torch.Tensor, terminals: torch.Tensor
+    observations: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    next_observations: torch.Tensor,
+    terminals: torch.Tensor,
 ) -> torch.Tensor:
     """One float32 row per transition, [s, a, 1, s', a, 1, r, 1 - terminal]: a batch is one gather.
 
-    ``FastIQL`` reads [s, a, 1] and [s', a, 1] as matmul operands: the 1 carries each first
+    The stacked networks read [s, a, 1] and [s', a, 1] as matmul operands: the 1 carries each first
     layer's bias, and the action next to s' meets only the value network's zero action weights.
     """
     n = len(observations)
     ones = torch.ones(n, 1, dtype=torch.float32, device=observations.device)
-    columns = [observations, actions, ones, next_observations, actions, ones, rewards.reshape(n, 1), 1.0 - terminals.reshape(n, 1).float()]
+    not_done = 1.0 - terminals.reshape(n, 1).float()
+    columns = [observations, actions, ones, next_observations, actions, ones, rewards.reshape(n, 1), not_done]
     return torch.cat([c.float() for c in columns], 1)
 
 
@@ -218,6 +208,17 @@ def unpack_transitions(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple
     """Views ([s, a, 1], [s', a, 1], r, 1 - terminal) of a packed batch."""
     width = obs_dim + act_dim + 1
     return batch[:, :width], batch[:, width : 2 * width], batch[:, 2 * width], batch[:, 2 * width + 1]
+
+
+def _cpu_copy(state: Any) -> Any:
+    """``state`` with every tensor copied to the CPU (nested dicts / lists / tuples): a snapshot."""
+    if isinstance(state, torch.Tensor):
+        return state.detach().to("cpu", copy=True)
+    if isinstance(state, dict):
+        return {key: _cpu_copy(value) for key, value in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(_cpu_copy(value) for value in state)
+    return state
 
 
 # ----------------------------------------------------------------------------------------------
@@ -291,7 +292,9 @@ class ReferenceIQL:
     (value_loss, q_loss, actor_loss); ``update_tensors`` is CORL's ``train`` on separate tensors.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, *, device: str | torch.device = "cpu", seed: int = 0):
+    def __init__(
+        self, obs_dim: int, act_dim: int, config: IQLConfig, *, device: str | torch.device = "cpu", seed: int = 0
+    ):
         self.config = config
         self.device = torch.device(device)
         with torch.random.fork_rng(devices=[]):  # seeded nn.Linear init; the global CPU RNG is restored
@@ -312,7 +315,8 @@ class ReferenceIQL:
 
     def update(self, batch: torch.Tensor) -> torch.Tensor:
         x, x_next, rewards, not_done = unpack_transitions(batch, self.obs_dim, self.act_dim)
-        obs, actions, next_obs = x[:, : self.obs_dim], x[:, self.obs_dim : self.obs_dim + self.act_dim], x_next[:, : self.obs_dim]
+        D, A = self.obs_dim, self.act_dim
+        obs, actions, next_obs = x[:, :D], x[:, D : D + A], x_next[:, :D]
         return self.update_tensors(obs, actions, rewards, next_obs, 1.0 - not_done)
 
     def update_tensors(
@@ -361,25 +365,232 @@ class ReferenceIQL:
         """The actor's layers as (weight [out, in], bias), views of the live parameters."""
         return [(m.weight.detach(), m.bias.detach()) for m in self.actor.net if isinstance(m, nn.Linear)]
 
+    _MODULES = ("qf", "vf", "actor", "q_target")
+    _OPTIMIZERS = ("q_optimizer", "v_optimizer", "actor_optimizer")
+
+    def state_dict(self) -> dict:
+        """Networks, targets, optimisers and the learning-rate schedule (a CPU snapshot of plain tensors)."""
+        state = {name: getattr(self, name).state_dict() for name in self._MODULES + self._OPTIMIZERS}
+        state["actor_lr_schedule"] = None if self.actor_lr_schedule is None else self.actor_lr_schedule.state_dict()
+        return _cpu_copy(state)
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self._MODULES + self._OPTIMIZERS:
+            getattr(self, name).load_state_dict(state[name])
+        if self.actor_lr_schedule is not None:
+            self.actor_lr_schedule.load_state_dict(state["actor_lr_schedule"])
+
 
 # ----------------------------------------------------------------------------------------------
-# Fast implementation: one stacked network, one forward, hand-written backward, fused Adam.
+# The stacked implementations: autograd (where losses are developed) and the fast one.
 # ----------------------------------------------------------------------------------------------
 
-SLOTS = ("q1_target", "q2_target", "q1", "q2", "value", "actor")
-"""The six networks of ``FastIQL``, stacked in this order. Every slot reads x = [s, a, 1]; the
-value and actor slots have all-zero first-layer weights on the action columns (kept at zero by
-masking their gradient), so they compute exactly V(s) and pi(s). A seventh matmul slot evaluates
-the value network on s' (a copy of its hidden weights in the matmul operands)."""
-TRAINED = slice(2, 6)
-"""The slots Adam updates: q1, q2, value, actor (the targets move only by Polyak averaging)."""
-VALUE, ACTOR, NEXT_VALUE = 4, 5, 6
+
+class StackedIQL:
+    """ReferenceIQL's step on one ``StackedMLP`` of the six networks, by autograd and torch.optim.Adam.
+
+    ``self.net`` stacks the networks of ``SLOTS[:6]``; its output layer has A rows for every network
+    (the critic and value heads use row 0; rows 1: are zero and get zero gradient). ``self.params``
+    names its layers ``w{i}`` [6, H, in + 1] (hidden layer i, bias as the last column; in = D + A,
+    then H) and ``heads`` [6, A, H + 1], plus the Gaussian actor's ``log_std`` [A]; ``self.grads``
+    holds their gradients under the same names (also each parameter's ``.grad``). The value and
+    actor networks read [s, a]: their first-layer action columns start at zero and their gradient
+    is zeroed, so they compute V(s) and pi(s). ``update`` takes a packed batch
+    (``pack_transitions``) and returns (value_loss, q_loss, actor_loss).
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: IQLConfig,
+        *,
+        device: str | torch.device = "cpu",
+        generator: torch.Generator | None = None,
+    ):
+        self.config = config
+        self.obs_dim, self.act_dim = D, A = obs_dim, act_dim
+        self.device = torch.device(device)
+        L, H = config.n_hidden, config.hidden_dim
+        self.net = StackedMLP(NETWORKS, [D + A] + [H] * L + [A], generator=generator, device=self.device)
+        self.log_std = nn.Parameter(torch.zeros(A, device=self.device)) if config.actor == "gaussian" else None
+        tensors = [*self.net.layers] + ([self.log_std] if self.log_std is not None else [])
+        names = [f"w{i}" for i in range(L)] + ["heads"] + (["log_std"] if self.log_std is not None else [])
+        for tensor in tensors:
+            tensor.grad = torch.zeros_like(tensor)  # filled in place by every backward
+        self.params = {name: tensor.detach() for name, tensor in zip(names, tensors)}
+        self.grads = {name: tensor.grad for name, tensor in zip(names, tensors)}
+        self._layers = names[: L + 1]
+        self._init_iql_structure(generator)
+        self._action_columns = self.grads["w0"][VALUE : ACTOR + 1, :, D : D + A]
+        self._targets = [self.params[k][Q1_TARGET : Q2_TARGET + 1] for k in self._layers]  # Polyak: <- online critics
+        self._sources = [self.params[k][Q1 : Q2 + 1] for k in self._layers]
+        self._loss_options = dict(
+            expectile=config.expectile, beta=config.beta, discount=config.discount, exp_adv_max=config.exp_adv_max
+        )
+
+        # Adam: CORL's three optimisers as parameter groups (critic and value share one group when
+        # their learning rates are equal; the actor's group is last, for the cosine schedule).
+        actor = [(k, ACTOR) for k in self._layers] + ([("log_std", slice(None))] if self.log_std is not None else [])
+        if config.critic_lr == config.value_lr:
+            group_views = [([(k, slice(Q1, VALUE + 1)) for k in self._layers], config.critic_lr)]
+        else:
+            group_views = [
+                ([(k, slice(Q1, Q2 + 1)) for k in self._layers], config.critic_lr),
+                ([(k, VALUE) for k in self._layers], config.value_lr),
+            ]
+        group_views.append((actor, config.actor_lr))
+        groups = [
+            {"params": [self.params[k][i] for k, i in views], "grads": [self.grads[k][i] for k, i in views], "lr": lr}
+            for views, lr in group_views
+        ]
+        self.optimizer = self._make_optimizer(groups)
+        self._actor_group = self.optimizer.param_groups[-1]
+        self.num_updates = 0
+
+    @torch.no_grad()
+    def _init_iql_structure(self, generator: torch.Generator | None) -> None:
+        """From the StackedMLP's nn.Linear init to CORL's networks: V and the actor read only s (zero
+        action-column weights; the rest of their first layer drawn again as nn.Linear(obs_dim, H)
+        would, fan_in = obs_dim), the critic and value heads have one output (row 0), the targets
+        start as copies of the critics and log std at 0."""
+        D, p = self.obs_dim, self.params
+        obs_only = StackedMLP(2, [D, self.config.hidden_dim], generator=generator, device=self.device).layers[0]
+        p["w0"][VALUE : ACTOR + 1] = 0.0
+        p["w0"][VALUE : ACTOR + 1, :, :D] = obs_only[:, :, :D]
+        p["w0"][VALUE : ACTOR + 1, :, -1] = obs_only[:, :, -1]
+        p["heads"][: VALUE + 1, 1:] = 0.0
+        for k in self._layers:
+            p[k][Q1_TARGET : Q2_TARGET + 1] = p[k][Q1 : Q2 + 1]
+
+    def _make_optimizer(self, groups: list[dict]) -> Any:
+        for group in groups:
+            for param, grad in zip(group["params"], group["grads"]):
+                param.grad = grad
+        torch_groups = [{"params": group["params"], "lr": group["lr"]} for group in groups]
+        return torch.optim.Adam(torch_groups, fused=True if _fused_adam_available(self.device) else None)
+
+    def load_reference(self, reference: ReferenceIQL) -> None:
+        """Copy the weights of a ``ReferenceIQL`` (for tests and learning-equivalence checks)."""
+        qf, q_target = reference.qf, reference.q_target
+        nets = [q_target.q1, q_target.q2, qf.q1, qf.q2, reference.vf.v, reference.actor.net]
+        with torch.no_grad():
+            self.params["heads"].zero_()
+            for k, net in enumerate(nets):
+                linears = [m for m in net if isinstance(m, nn.Linear)]
+                layers = [self.params[f"w{i}"][k] for i in range(len(linears) - 1)]
+                layers.append(self.params["heads"][k, : linears[-1].out_features])
+                for layer, linear in zip(layers, linears):
+                    layer.zero_()
+                    layer[:, : linear.in_features] = linear.weight
+                    layer[:, -1] = linear.bias
+            if reference.actor.log_std is not None:
+                self.params["log_std"].copy_(reference.actor.log_std)
+
+    # -- the update ----------------------------------------------------------------------------
+
+    def update(self, batch: torch.Tensor) -> torch.Tensor:
+        """One IQL step on a packed batch; returns (value_loss, q_loss, actor_loss), detached."""
+        cfg = self.config
+        losses = self.compute_gradients(batch)
+        self.optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
+        self.num_updates += 1
+        if cfg.actor_lr_schedule == "cosine":  # CosineAnnealingLR's closed form with eta_min = 0
+            progress = min(self.num_updates, cfg.num_updates) / max(cfg.num_updates, 1)
+            self._actor_group["lr"] = cfg.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return losses
+
+    def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:
+        """The three losses of ``iql_losses``, and their gradients written into ``self.grads``."""
+        D, A = self.obs_dim, self.act_dim
+        x, x_next, rewards, not_done = unpack_transitions(batch, D, A)
+        for grad in self.grads.values():
+            grad.zero_()
+        with torch.enable_grad():
+            outputs = torch.cat([self.net(x[:, :-1]), self.net(x_next[:, :-1], stacks=[VALUE])]).transpose(1, 2)
+            actions = x[:, D : D + A]
+            total, losses = summed_iql_losses(outputs, self.log_std, rewards, not_done, actions, **self._loss_options)
+            total.backward()
+        self._action_columns.zero_()  # V and the actor do not see the action
+        return losses.detach()
+
+    # -- the actor, for acting; checkpoints ----------------------------------------------------
+
+    def actor_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The actor's layers as (weight [out, in], bias), fp32 views of the live parameters."""
+        p, D = self.params, self.obs_dim
+        layers = [(p["w0"][ACTOR, :, :D], p["w0"][ACTOR, :, -1])]
+        layers += [(p[f"w{i}"][ACTOR, :, :-1], p[f"w{i}"][ACTOR, :, -1]) for i in range(1, self.config.n_hidden)]
+        return layers + [(p["heads"][ACTOR, :, :-1], p["heads"][ACTOR, :, -1])]
+
+    def state_dict(self) -> dict:
+        """Parameters (targets included), optimiser state and the update count (a CPU snapshot)."""
+        state = {"params": self.params, "optimizer": self.optimizer.state_dict(), "num_updates": self.num_updates}
+        return _cpu_copy(state)
+
+    def load_state_dict(self, state: dict) -> None:
+        with torch.no_grad():
+            for name, param in self.params.items():
+                param.copy_(state["params"][name])
+        self.optimizer.load_state_dict(state["optimizer"])  # torch.optim.Adam replaces its group dicts
+        self._actor_group = self.optimizer.param_groups[-1]
+        self.num_updates = int(state["num_updates"])
 
 
-def _relu_backward(grad: torch.Tensor, activation: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """Gradient through a ReLU: ``grad`` where ``activation > 0``, else 0 (``activation`` may be
-    the ReLU's input or its output)."""
-    return torch.ops.aten.threshold_backward.grad_input(grad, activation, 0, grad_input=out)
+class FastIQL(StackedIQL):
+    """StackedIQL's step without autograd: ``ManualPass`` forward and backward through the stacked
+    networks, the loss gradients w.r.t. their outputs from ``torch.func`` (compiled for long runs),
+    fused Adam through the functional ``torch.optim.adam.adam``, all under ``torch.inference_mode``.
+
+    Hidden layers run in ``matmul_dtype`` (``IQLConfig.matmul_precision``); heads, losses, the
+    gradients handed to Adam and Adam itself are fp32.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: IQLConfig,
+        *,
+        device: str | torch.device = "cpu",
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__(obs_dim, act_dim, config, device=device, generator=generator)
+        self.matmul_dtype = resolve_matmul_dtype(config.matmul_precision, self.device)
+        slot_stacks = list(range(NETWORKS)) + [VALUE]  # the seventh slot: V on s'
+        self._pass = ManualPass(
+            self.net, [self.grads[k] for k in self._layers], slot_stacks=slot_stacks, group_sizes=(NETWORKS, 1),
+            trained=TRAINED, matmul_dtype=self.matmul_dtype,
+        )
+        loss = functools.partial(summed_iql_losses, **self._loss_options)
+        argnums = (0, 1) if self.log_std is not None else 0  # d / d outputs (and d / d log std)
+        gradients = torch.func.grad_and_value(loss, argnums=argnums, has_aux=True)
+        compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
+        self._loss_gradients = _CompiledOrEager(gradients) if compile_losses else gradients
+
+    def _make_optimizer(self, groups: list[dict]) -> Any:
+        return _FusedAdam(groups, self.device)
+
+    @torch.inference_mode()  # no autograd here: skipping its dispatch bookkeeping saves ~2 us per op
+    def update(self, batch: torch.Tensor) -> torch.Tensor:
+        return super().update(batch)
+
+    @torch.inference_mode()
+    def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:
+        """Forward pass, the three losses, and their gradients written into ``self.grads``."""
+        D, A = self.obs_dim, self.act_dim
+        x, x_next, rewards, not_done = unpack_transitions(batch, D, A)  # [s, a, 1], [s', a, 1]
+        outputs = self._pass.forward([x, x_next])  # [7, A, B]
+        log_std = self.params.get("log_std")
+        grads, (_, losses) = self._loss_gradients(outputs, log_std, rewards, not_done, x[:, D : D + A])
+        grad_outputs, grad_log_std = grads if log_std is not None else (grads, None)
+        if grad_log_std is not None:
+            self.grads["log_std"].copy_(grad_log_std)
+        self._pass.backward(grad_outputs[TRAINED])
+        self._action_columns.zero_()  # V and the actor do not see the action
+        return losses
 
 
 class _CompiledOrEager:
@@ -399,313 +610,90 @@ class _CompiledOrEager:
         return self.fn(*args, **kwargs)
 
 
+@functools.cache
+def _fused_adam_available(device: torch.device) -> bool:
+    """Whether PyTorch has a fused Adam kernel for ``device`` (CPU: torch >= 2.4)."""
+    probe = [torch.zeros(1, device=device) for _ in range(3)]
+    try:
+        functional_adam(
+            [probe[0]], [probe[1]], [probe[2]], [torch.zeros(1, device=device)], [], [torch.zeros((), device=device)],
+            fused=True, amsgrad=False, beta1=0.9, beta2=0.999, lr=0.0, weight_decay=0.0, eps=1e-8, maximize=False,
+        )
+        return True
+    except (RuntimeError, NotImplementedError):
+        return False
+
+
+DIRECT_FUSED_ADAM_TORCH = ((2, 4), (3, 0))
+"""Torch versions [from, to) on which ``_FusedAdam`` calls the private ``torch._fused_adam_`` op
+directly: its signature is unchanged from 2.4 (its first CPU version) through 2.13, and
+tests/test_iql.py holds its steps equal to ``torch.optim.Adam``'s."""
+
+
 class _FusedAdam:
     """Adam with torch.optim.Adam's defaults (betas 0.9/0.999, eps 1e-8, no weight decay) over fixed
-    groups of tensors, one fused kernel call per group.
+    groups of tensors, one fused-kernel call per group. ``param_groups`` hold ``params``, ``grads``
+    and ``lr``.
 
-    ``torch.optim.Adam(fused=True)`` runs the same kernel, but its per-step Python bookkeeping
-    (grouping, state lookup, a step counter per tensor) costs more than the kernel at this size.
-    Where the fused kernel is missing (old torch on CPU) this falls back to ``torch.optim.Adam``.
+    ``torch.optim.Adam(fused=True)`` runs the same kernel, but its per-step bookkeeping (grouping,
+    one step tensor per parameter) costs more than the kernel at this size: on the paper-size
+    networks (2-core Xeon, torch 2.13) 130 us per update more than calling the kernel directly, the
+    public functional ``torch.optim.adam.adam`` 65 us more (4% / 2% of an update). So the kernel is
+    called directly on the checked torch versions (``DIRECT_FUSED_ADAM_TORCH``) where a probe call
+    succeeds, and through ``torch.optim.adam.adam`` everywhere else (``direct`` forces either).
     """
 
-    def __init__(self, groups: list[dict], device: torch.device):
-        """``groups``: dicts with ``params``, ``grads`` (lists of same-shaped tensors) and ``lr``."""
-        self.groups = groups
+    def __init__(self, groups: list[dict], device: torch.device, direct: bool | None = None):
+        self.param_groups = groups
+        self.fused = _fused_adam_available(device)
+        self.direct = self.fused and _direct_kernel_checked(device) if direct is None else direct
+        self._step = torch.zeros((), dtype=torch.float32, device=device)  # shared by a group's tensors
         for group in groups:
             group["exp_avgs"] = [torch.zeros_like(t) for t in group["params"]]
             group["exp_avg_sqs"] = [torch.zeros_like(t) for t in group["params"]]
-        self.step_count = torch.zeros((), dtype=torch.float32, device=device)
-        self._fallback: torch.optim.Adam | None = None
-        if not self._fused_kernel_available(device):
-            for group in groups:
-                for param, grad in zip(group["params"], group["grads"]):
-                    param.grad = grad
-            self._fallback = torch.optim.Adam([{"params": g["params"], "lr": g["lr"]} for g in groups])
-
-    @staticmethod
-    def _fused_kernel_available(device: torch.device) -> bool:
-        probe = [torch.zeros(1, device=device) for _ in range(4)]
-        try:
-            torch._fused_adam_(
-                [probe[0]], [probe[1]], [probe[2]], [probe[3]], [], [torch.ones((), device=device)],
-                lr=0.0, beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
-            )
-            return True
-        except (AttributeError, RuntimeError, NotImplementedError):
-            return False
+            # The functional path increments one step tensor per parameter itself.
+            n = len(group["params"])
+            group["steps"] = [self._step] * n if self.direct else [self._step.clone() for _ in range(n)]
 
     def step(self) -> None:
-        if self._fallback is not None:
-            for group, torch_group in zip(self.groups, self._fallback.param_groups):
-                torch_group["lr"] = group["lr"]
-            self._fallback.step()
-            return
-        self.step_count += 1
-        for group in self.groups:
-            params = group["params"]
-            torch._fused_adam_(
-                params, group["grads"], group["exp_avgs"], group["exp_avg_sqs"], [], [self.step_count] * len(params),
-                lr=group["lr"], beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
-            )
+        options = dict(amsgrad=False, beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, maximize=False)
+        if self.direct:
+            self._step += 1
+        for group in self.param_groups:
+            tensors = (group["params"], group["grads"], group["exp_avgs"], group["exp_avg_sqs"], [], group["steps"])
+            if self.direct:
+                torch._fused_adam_(*tensors, lr=group["lr"], **options)
+            else:
+                functional_adam(*tensors, fused=self.fused, lr=group["lr"], **options)
+
+    def state_dict(self) -> dict:
+        steps = int(self.param_groups[0]["steps"][0].item()) if self.param_groups else 0
+        moments = ("lr", "exp_avgs", "exp_avg_sqs")
+        return {"step": steps, "groups": [{key: group[key] for key in moments} for group in self.param_groups]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for group, saved in zip(self.param_groups, state["groups"], strict=True):
+            group["lr"] = float(saved["lr"])
+            for key in ("exp_avgs", "exp_avg_sqs"):
+                for tensor, value in zip(group[key], saved[key], strict=True):
+                    tensor.copy_(value)
+            for step in group["steps"]:
+                step.fill_(float(state["step"]))
 
 
-class _Workspace:
-    """Per-step buffers for one batch size B, allocated once (fresh large CPU allocations cost page
-    faults on every step), with the views ``compute_gradients`` uses. Activations are feature-major:
-    [slot, features (+ a row of ones), batch]; slots are ``SLOTS`` plus V on s' (slot 6)."""
-
-    def __init__(self, H: int, A: int, B: int, L: int, dtype: torch.dtype, device: torch.device):
-        def with_ones_row(dtype: torch.dtype) -> torch.Tensor:
-            t = torch.empty(7, H + 1, B, dtype=dtype, device=device)
-            t[:, H] = 1.0
-            return t
-
-        self.batch_size = B
-        self.pre = torch.empty(7, H, B, dtype=dtype, device=device)  # current layer's pre-activations
-        self.hidden = [with_ones_row(dtype) for _ in range(L - 1)]  # ReLU outputs below the last layer
-        self.last = with_ones_row(torch.float32)  # fp32 ReLU output of the last hidden layer
-        self.heads = torch.empty(7, A, B, device=device)  # head outputs (Q and V use row 0)
-        self.grad_last = torch.empty(4, H + 1, B, device=device)  # fp32 d loss / d last, trained slots
-        self.grad_z = torch.empty(4, H, B, dtype=dtype, device=device)  # d loss / d pre-activations
-        self.grad_h = torch.empty(4, H + 1, B, dtype=dtype, device=device)  # d loss / d a hidden output
-
-        self.pre_six = self.pre[:NEXT_VALUE].view(-1, B)  # layer 0 output of the six slots on x
-        self.pre_next_value, self.pre_trained = self.pre[NEXT_VALUE], self.pre[TRAINED]
-        self.hidden_relu = [h[:, :H] for h in self.hidden]
-        self.hidden_trained_t = [h[TRAINED].transpose(1, 2) for h in self.hidden]
-        self.hidden_trained_relu = [h[TRAINED, :H] for h in self.hidden]
-        self.last_relu = self.last[:, :H]
-        self.last_trained_t = self.last[TRAINED].transpose(1, 2)
-        self.grad_last_relu, self.grad_h_relu = self.grad_last[:, :H], self.grad_h[:, :H]
-        self.grad_z_flat = self.grad_z.view(-1, B)
-
-
-class FastIQL:
-    """The IQL step of ``ReferenceIQL``, computed on one stacked network with a manual backward.
-
-    Parameters live in one flat fp32 buffer (``self.flat``; gradients in ``self.grad_flat``)
-    with named views. Every layer keeps its bias as the last column of its weight and every
-    activation carries a row of ones, so a layer is one matmul and its weight gradient includes
-    the bias gradient:
-
-    * ``w{i}`` [6, H, in + 1] - hidden layer i of every slot in ``SLOTS`` (in = D + A, then H);
-    * ``heads`` [6, A, H + 1] - the output layers; the critic and value heads use row 0 only
-      (rows 1: are zero and get zero gradient);
-    * ``log_std`` [A] - the Gaussian actor's state-independent log standard deviation.
-
-    Activations are feature-major, so every matmul operand is contiguous or a plain transpose,
-    and a hidden layer of all seven slots (with V on s') is one ``bmm``. Hidden layers run in
-    ``matmul_dtype``; their operands are copies of the fp32 weights refreshed at each step (bf16
-    where chosen), and in bf16 their weight gradients come back in one copy. Heads, losses, the
-    gradients handed to Adam and Adam itself are fp32. ``update`` takes a packed batch
-    (``pack_transitions``) and returns the three losses.
-    """
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        config: IQLConfig,
-        *,
-        device: str | torch.device = "cpu",
-        generator: torch.Generator | None = None,
-    ):
-        self.config = config
-        self.obs_dim, self.act_dim = D, A = obs_dim, act_dim
-        self.device = torch.device(device)
-        self.matmul_dtype = low = resolve_matmul_dtype(config.matmul_precision, self.device)
-        H, L, n = config.hidden_dim, config.n_hidden, len(SLOTS)
-        self._hidden = [f"w{i}" for i in range(L)]
-
-        # Parameters and gradients: named views of two flat fp32 buffers.
-        in_dims = [D + A + 1] + [H + 1] * (L - 1)
-        shapes = {f"w{i}": (n, H, in_dims[i]) for i in range(L)}
-        shapes.update({"heads": (n, A, H + 1), "log_std": (A,)})
-        self.flat, self.params = _flat_views(shapes, self.device)
-        self.grad_flat, self.grads = _flat_views(shapes, self.device)
-        self._init_parameters(generator)
-
-        # The matmul operands, refreshed from the parameters at every step: layer 0 of the six
-        # slots (in the matmul dtype), deeper layers and heads of seven (slot 6 repeats the value
-        # network, for V(s')). In fp32, layer 0 reads the parameters themselves.
-        operand_shapes = {f"w{i}": (n if i == 0 else n + 1, H, in_dims[i]) for i in range(L)}
-        if low == torch.float32:
-            deeper = {k: shape for k, shape in operand_shapes.items() if k != "w0"}
-            self._mm = {"w0": self.params["w0"], **_flat_views(deeper, self.device)[1]}
-            self._refresh_dst, self._refresh_src = [], []
-        else:
-            self._mm = _flat_views(operand_shapes, self.device, low)[1]
-            self._refresh_dst, self._refresh_src = [self._mm["w0"]], [self.params["w0"]]
-        self._heads_mm = torch.empty(n + 1, A, H + 1, device=self.device)
-        for k, operand in [(k, self._mm[k]) for k in self._hidden[1:]] + [("heads", self._heads_mm)]:
-            self._refresh_dst += [operand[:n], operand[NEXT_VALUE]]
-            self._refresh_src += [self.params[k], self.params[k][VALUE]]
-        # Where the hidden layers' weight gradients are written: the fp32 gradients, or bf16
-        # buffers copied into them in one call.
-        if low == torch.float32:
-            self._mm_grads = {k: self.grads[k][TRAINED] for k in self._hidden}
-        else:
-            self._mm_grads = {k: torch.empty_like(self._mm[k][TRAINED]) for k in self._hidden}
-        self._grad_copy = ([self.grads[k][TRAINED] for k in self._hidden], [self._mm_grads[k] for k in self._hidden])
-        self._workspace: _Workspace | None = None
-        # Views used at every step.
-        self._w0_six, self._w0_value = self._mm["w0"].view(-1, D + A + 1), self._mm["w0"][VALUE]
-        self._w_trained_t = {k: self._mm[k][TRAINED].transpose(1, 2) for k in self._hidden}
-        self._dw0 = self._mm_grads["w0"].view(-1, D + A + 1)
-        self._heads_trained_t = self.params["heads"][TRAINED].transpose(1, 2)
-        self._grad_heads_trained = self.grads["heads"][TRAINED]
-        self._action_columns = self.grads["w0"][VALUE : ACTOR + 1, :, D : D + A]
-
-        # The losses and their output gradients: one pure function, compiled for long runs.
-        losses = functools.partial(
-            iql_head_losses,
-            expectile=config.expectile, beta=config.beta, discount=config.discount, exp_adv_max=config.exp_adv_max,
+def _direct_kernel_checked(device: torch.device) -> bool:
+    low, high = DIRECT_FUSED_ADAM_TORCH
+    if not low <= torch.__version__ < high:  # a TorchVersion compares with tuples
+        return False
+    probe = [torch.zeros(1, device=device) for _ in range(4)]
+    try:
+        torch._fused_adam_(
+            [probe[0]], [probe[1]], [probe[2]], [probe[3]], [], [torch.ones((), device=device)],
+            lr=0.0, beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
         )
-        compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
-        self._head_losses = _CompiledOrEager(losses) if compile_losses else losses
-
-        # Adam over the trained slots: CORL's three optimisers as groups of one fused Adam (the
-        # critic and value groups share a kernel call when their learning rates are equal).
-        trained = self._hidden + ["heads"]
-        critic = [(k, slice(2, 4)) for k in trained]
-        value = [(k, VALUE) for k in trained]
-        actor = [(k, ACTOR) for k in trained] + ([("log_std", slice(None))] if config.actor == "gaussian" else [])
-        if config.critic_lr == config.value_lr:
-            group_views = [(critic + value, config.critic_lr), (actor, config.actor_lr)]
-        else:
-            group_views = [(critic, config.critic_lr), (value, config.value_lr), (actor, config.actor_lr)]
-        groups = [
-            {"params": [self.params[k][i] for k, i in views], "grads": [self.grads[k][i] for k, i in views], "lr": lr}
-            for views, lr in group_views
-        ]
-        self.optimizer = _FusedAdam(groups, self.device)
-        self._actor_group = groups[-1]
-        self._targets = [self.params[k][0:2] for k in trained]  # Polyak: targets <- online critics
-        self._sources = [self.params[k][2:4] for k in trained]
-        self.num_updates = 0
-
-    # -- construction helpers ------------------------------------------------------------------
-
-    def _init_parameters(self, generator: torch.Generator | None) -> None:
-        """nn.Linear's default init U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases,
-        drawn from ``generator``; targets start as copies, log std at 0, and the value/actor
-        weights on the action columns at 0."""
-        D, A, H, p = self.obs_dim, self.act_dim, self.config.hidden_dim, self.params
-
-        def linear(out_features: int, in_features: int) -> torch.Tensor:
-            """[out, in + 1]: the weight and bias column of one nn.Linear."""
-            u = torch.rand((out_features, in_features + 1), generator=generator, device=self.device)
-            return (u * 2 - 1) / math.sqrt(in_features)
-
-        for k in range(TRAINED.start, TRAINED.stop):
-            for i in range(self.config.n_hidden):
-                fan_in = H if i > 0 else (D + A if SLOTS[k] in ("q1", "q2") else D)
-                layer = linear(H, fan_in)
-                p[f"w{i}"][k, :, :fan_in] = layer[:, :-1]
-                p[f"w{i}"][k, :, -1] = layer[:, -1]
-            rows = A if k == ACTOR else 1
-            p["heads"][k, :rows] = linear(rows, H)
-        for name in self._hidden + ["heads"]:
-            p[name][0:2] = p[name][2:4]
-
-    def load_reference(self, reference: ReferenceIQL) -> None:
-        """Copy the weights of a ``ReferenceIQL`` (for tests and learning-equivalence checks)."""
-        nets = [reference.q_target.q1, reference.q_target.q2, reference.qf.q1, reference.qf.q2, reference.vf.v, reference.actor.net]
-        with torch.no_grad():
-            self.params["heads"].zero_()
-            for k, net in enumerate(nets):
-                linears = [m for m in net if isinstance(m, nn.Linear)]
-                layers = [self.params[f"w{i}"][k] for i in range(len(linears) - 1)]
-                layers.append(self.params["heads"][k, : linears[-1].out_features])
-                for layer, linear in zip(layers, linears):
-                    layer.zero_()
-                    layer[:, : linear.in_features] = linear.weight
-                    layer[:, -1] = linear.bias
-            if reference.actor.log_std is not None:
-                self.params["log_std"].copy_(reference.actor.log_std)
-
-    # -- the update ----------------------------------------------------------------------------
-
-    @torch.inference_mode()  # no autograd here: skipping its dispatch bookkeeping saves ~2 us per op
-    def update(self, batch: torch.Tensor) -> torch.Tensor:
-        """One IQL step on a packed batch; returns (value_loss, q_loss, actor_loss), detached."""
-        cfg = self.config
-        losses = self.compute_gradients(batch)
-        self.optimizer.step()
-        torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
-        self.num_updates += 1
-        if cfg.actor_lr_schedule == "cosine":  # CosineAnnealingLR's closed form with eta_min = 0
-            progress = min(self.num_updates, cfg.num_updates) / max(cfg.num_updates, 1)
-            self._actor_group["lr"] = cfg.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
-        return losses
-
-    @torch.inference_mode()
-    def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:
-        """Forward pass, the three losses, and their gradients written into ``self.grads``."""
-        cfg, p, g, mm = self.config, self.params, self.grads, self._mm
-        D, A, L, B = self.obs_dim, self.act_dim, cfg.n_hidden, batch.shape[0]
-        f32, low = torch.float32, self.matmul_dtype
-        ws = self._workspace
-        if ws is None or ws.batch_size != B:
-            ws = self._workspace = _Workspace(cfg.hidden_dim, A, B, L, low, self.device)
-        torch._foreach_copy_(self._refresh_dst, self._refresh_src)  # the matmul operands follow the weights
-        x, x_next, rewards, not_done = unpack_transitions(batch, D, A)  # [s, a, 1], [s', a, 1]
-        x_mm, x_next_mm = x.to(low), x_next.to(low)
-
-        # ---- forward: the six slots on x and V on x_next, one matmul per layer
-        torch.mm(self._w0_six, x_mm.t(), out=ws.pre_six)
-        torch.mm(self._w0_value, x_next_mm.t(), out=ws.pre_next_value)
-        for i in range(1, L):
-            torch.clamp_min(ws.pre, 0, out=ws.hidden_relu[i - 1])
-            torch.bmm(mm[f"w{i}"], ws.hidden[i - 1], out=ws.pre)
-        if low == f32:
-            torch.clamp_min(ws.pre, 0, out=ws.last_relu)
-        else:
-            ws.last_relu.copy_(ws.pre).relu_()
-        torch.bmm(self._heads_mm, ws.last, out=ws.heads)  # [7, A, B]
-
-        # ---- the three losses and their gradients w.r.t. the head outputs (fp32)
-        log_std = p["log_std"] if cfg.actor == "gaussian" else None
-        losses, grad_heads, grad_log_std = self._head_losses(ws.heads, rewards, not_done, x[:, D : D + A].t(), log_std)
-        if grad_log_std is not None:
-            g["log_std"].copy_(grad_log_std)
-
-        # ---- backward: heads (fp32; weight gradients include the bias column), then hidden layers
-        torch.bmm(grad_heads, ws.last_trained_t, out=self._grad_heads_trained)
-        torch.bmm(self._heads_trained_t, grad_heads, out=ws.grad_last)
-        grad_z = _relu_backward(ws.grad_last_relu, ws.pre_trained, out=ws.grad_z)  # fp32 in, matmul dtype out
-        for i in range(L - 1, 0, -1):
-            torch.bmm(grad_z, ws.hidden_trained_t[i - 1], out=self._mm_grads[f"w{i}"])
-            # The full transpose (bias column included) is a plain view; its last row is unused.
-            torch.bmm(self._w_trained_t[f"w{i}"], grad_z, out=ws.grad_h)
-            grad_z = _relu_backward(ws.grad_h_relu, ws.hidden_trained_relu[i - 1], out=ws.grad_z)
-        torch.mm(ws.grad_z_flat, x_mm, out=self._dw0)
-        if low != f32:
-            torch._foreach_copy_(*self._grad_copy)
-        self._action_columns.zero_()  # V and the actor do not see the action
-        return losses
-
-    # -- the actor, for acting -----------------------------------------------------------------
-
-    def actor_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """The actor's layers as (weight [out, in], bias), fp32 views of the live parameters."""
-        p, D = self.params, self.obs_dim
-        layers = [(p["w0"][ACTOR, :, :D], p["w0"][ACTOR, :, -1])]
-        layers += [(p[f"w{i}"][ACTOR, :, :-1], p[f"w{i}"][ACTOR, :, -1]) for i in range(1, self.config.n_hidden)]
-        return layers + [(p["heads"][ACTOR, :, :-1], p["heads"][ACTOR, :, -1])]
-
-
-def _flat_views(
-    shapes: dict[str, tuple[int, ...]], device: torch.device, dtype: torch.dtype = torch.float32
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """One flat zero buffer and a named, contiguous view into it per shape (in order)."""
-    sizes = [math.prod(s) for s in shapes.values()]
-    flat = torch.zeros(sum(sizes), device=device, dtype=dtype)
-    views, offset = {}, 0
-    for (name, shape), size in zip(shapes.items(), sizes):
-        views[name] = flat[offset : offset + size].view(shape)
-        offset += size
-    return flat, views
+        return True
+    except (AttributeError, RuntimeError, NotImplementedError, TypeError):
+        return False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -740,18 +728,22 @@ class IQLPolicy:
 
     def snapshot(self, device: str | torch.device = "cpu") -> IQLPolicy:
         """A copy that no longer follows training (on ``device``)."""
-        layers = [(w.detach().to(device, torch.float32, copy=True), b.detach().to(device, torch.float32, copy=True)) for w, b in self.layers]
-        return IQLPolicy(layers, self.obs_mean.to(device, copy=True), self.obs_std.to(device, copy=True))
+        return IQLPolicy.from_state_dict(self.state_dict(), device)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        state = {"obs_mean": self.obs_mean.cpu(), "obs_std": self.obs_std.cpu()}
+        """Compact CPU copies of the layers and the normalisation (loads with ``weights_only=True``)."""
+        state = {"obs_mean": self.obs_mean, "obs_std": self.obs_std}
         for i, (weight, bias) in enumerate(self.layers):
-            state[f"layer{i}.weight"], state[f"layer{i}.bias"] = weight.detach().cpu(), bias.detach().cpu()
-        return state
+            state[f"layer{i}.weight"], state[f"layer{i}.bias"] = weight, bias
+        # A copy of a view holds only the view's elements (not the stacked networks it points into).
+        return {key: value.detach().to("cpu", torch.float32, copy=True).contiguous() for key, value in state.items()}
 
     @classmethod
     def from_state_dict(cls, state: dict[str, torch.Tensor], device: str | torch.device = "cpu") -> IQLPolicy:
-        n_layers = sum(1 for k in state if k.endswith(".weight"))
+        n_layers = sum(1 for k in state if k.startswith("layer") and k.endswith(".weight"))
+        expected = {"obs_mean", "obs_std"} | {f"layer{i}.{p}" for i in range(n_layers) for p in ("weight", "bias")}
+        if n_layers == 0 or set(state) != expected:
+            raise ClarifyError(f"not an IQL policy state: keys {sorted(state)}")
         layers = [(state[f"layer{i}.weight"].to(device), state[f"layer{i}.bias"].to(device)) for i in range(n_layers)]
         return cls(layers, state["obs_mean"].to(device), state["obs_std"].to(device))
 
@@ -763,11 +755,13 @@ class TransitionSampler:
         self.transitions, self.batch_size, self.generator = transitions, batch_size, generator
 
     def sample(self) -> torch.Tensor:
-        idx = torch.randint(len(self.transitions), (self.batch_size,), generator=self.generator, device=self.transitions.device)
+        n, device = len(self.transitions), self.transitions.device
+        idx = torch.randint(n, (self.batch_size,), generator=self.generator, device=device)
         return self.transitions.index_select(0, idx)
 
 
-Implementation = Literal["fast", "reference"]
+Implementation = Literal["fast", "stacked", "reference"]
+Learner = FastIQL | StackedIQL | ReferenceIQL
 
 
 def make_learner(
@@ -778,14 +772,15 @@ def make_learner(
     implementation: Implementation = "fast",
     device: str | torch.device = "cpu",
     seed: int = 0,
-) -> FastIQL | ReferenceIQL:
-    """The IQL learner ``train_iql`` uses (``fast``), or the plain CORL one (``reference``)."""
-    if implementation == "fast":
+) -> Learner:
+    """The IQL learner ``train_iql`` uses (``fast``), its autograd twin (``stacked``) or CORL's (``reference``)."""
+    if implementation in ("fast", "stacked"):
         generator = torch.Generator(device=torch.device(device)).manual_seed(seed)
-        return FastIQL(obs_dim, act_dim, config, device=device, generator=generator)
+        learner_class = FastIQL if implementation == "fast" else StackedIQL
+        return learner_class(obs_dim, act_dim, config, device=device, generator=generator)
     if implementation == "reference":
         return ReferenceIQL(obs_dim, act_dim, config, device=device, seed=seed)
-    raise ClarifyError(f"unknown IQL implementation {implementation!r}; use 'fast' or 'reference'")
+    raise ClarifyError(f"unknown IQL implementation {implementation!r}; use 'fast', 'stacked' or 'reference'")
 
 
 @dataclass
@@ -795,17 +790,23 @@ class IQLResult:
     policy: IQLPolicy
     """The final deterministic actor on raw observations (a CPU snapshot)."""
     curve: list[tuple[int, float]]
-    """(update, score) of every evaluation, in order."""
+    """(update, score) of every evaluation, in order (those before a resume point included)."""
     losses: dict[str, float]
     """The three losses averaged over the last ``log_every`` updates."""
     loss_history: list[tuple[int, dict[str, float]]] = field(default_factory=list)
     """(update, losses averaged over the preceding ``log_every`` updates)."""
     updates_per_s: float = float("nan")
-    """Training throughput, evaluation time excluded (a one-off ``torch.compile`` included)."""
+    """Training throughput of this call, evaluation time excluded (a one-off ``torch.compile`` included)."""
     train_time_s: float = 0.0
     eval_time_s: float = 0.0
     matmul_dtype: str = "float32"
-    """Hidden-layer matmul precision the learner ran with."""
+    """Hidden-layer matmul precision the learner ran with: "float32" or "bfloat16"."""
+    resumed_from: int = 0
+    """The update a resumed run continued after (0: trained from scratch)."""
+
+
+CHECKPOINT_FORMAT = "clarify.iql.v1"
+"""Tag of the states ``train_iql`` hands to ``on_checkpoint``."""
 
 
 def train_iql(
@@ -822,13 +823,22 @@ def train_iql(
     on_eval: Callable[[int, float, dict[str, float]], None] | None = None,
     progress: bool = True,
     implementation: Implementation = "fast",
+    resume: dict | None = None,
+    on_checkpoint: Callable[[dict], None] | None = None,
 ) -> IQLResult:
     """Train IQL on a fixed dataset (rewards already scaled by the caller).
 
     ``evaluate(policy_fn, step) -> score`` is called every ``config.eval_every`` updates and after
     the last one, with ``policy_fn`` acting on raw observation batches; ``on_eval(step, score,
-    losses)`` is told each result. ``implementation="reference"`` runs the plain CORL update
-    instead of the fast one (same interface; for checks and benchmarks).
+    losses)`` is told each result. ``implementation`` picks the learner (``make_learner``).
+
+    After each evaluation point (and its ``on_eval``), ``on_checkpoint(state)`` receives everything
+    needed to continue: networks, targets, optimiser state, the sampler's generator state, the
+    step, the curve and the loss log so far, as plain CPU tensors, dicts, lists, numbers and
+    strings (``torch.load(path, weights_only=True)`` reads it back). ``resume=state`` continues
+    after ``state["step"]`` with the same data, config, seed and implementation: the curve and
+    the final parameters equal an uninterrupted run's bit for bit, and ``on_eval`` is called only
+    for the evaluations after the resume point.
     """
     config = config or IQLConfig()
     device = torch.device(device)
@@ -840,22 +850,35 @@ def train_iql(
         mean, std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
     as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
     obs_mean, obs_std = as_tensor(mean), as_tensor(std)
-    transitions = pack_transitions(
-        (as_tensor(obs) - obs_mean) / obs_std, as_tensor(act), as_tensor(rew), (as_tensor(next_obs) - obs_mean) / obs_std, as_tensor(term)
-    )
+    normalized = lambda o: (as_tensor(o) - obs_mean) / obs_std  # noqa: E731
+    states, next_states = normalized(obs), normalized(next_obs)
+    transitions = pack_transitions(states, as_tensor(act), as_tensor(rew), next_states, as_tensor(term))
 
     learner = make_learner(obs_dim, act_dim, config, implementation=implementation, device=device, seed=seed)
     sampler = TransitionSampler(transitions, config.batch_size, torch.Generator(device=device).manual_seed(seed + 1))
     policy = IQLPolicy(learner.actor_layers(), obs_mean, obs_std)
+    identity = {"format": CHECKPOINT_FORMAT, "implementation": implementation, "obs_dim": obs_dim, "act_dim": act_dim,
+                "seed": seed, "config": asdict(config)}
 
-    bar = _progress_bar(config.num_updates, progress)
+    start = 0
     curve: list[tuple[int, float]] = []
     history: list[tuple[int, dict[str, float]]] = []
     loss_sum, loss_count = torch.zeros(3, device=device), 0
     last_losses = dict.fromkeys(LOSS_NAMES, float("nan"))
+    if resume is not None:
+        _check_resumable(resume, identity, config.num_updates)
+        start = int(resume["step"])
+        learner.load_state_dict(resume["learner"])
+        sampler.generator.set_state(resume["sampler"])
+        curve = [(int(s), float(v)) for s, v in resume["curve"]]
+        history = [(int(s), {k: float(v) for k, v in losses.items()}) for s, losses in resume["loss_history"]]
+        last_losses = {k: float(v) for k, v in resume["last_losses"].items()}
+        loss_sum, loss_count = resume["loss_sum"].to(device, copy=True), int(resume["loss_count"])
+
+    bar = _progress_bar(config.num_updates, start, progress)
     train_time = eval_time = 0.0
     tick = time.perf_counter()
-    for step in range(1, config.num_updates + 1):
+    for step in range(start + 1, config.num_updates + 1):
         loss_sum += learner.update(sampler.sample())
         loss_count += 1
         is_last = step == config.num_updates
@@ -869,34 +892,63 @@ def train_iql(
         if bar is not None:
             bar.update(1)
         if step % config.eval_every == 0 or is_last:
+            _synchronize(device)
+            now = time.perf_counter()
+            train_time += now - tick
             score = None
             if evaluate is not None:
-                _synchronize(device)
-                now = time.perf_counter()
-                train_time += now - tick
                 score = float(evaluate(policy.act, step))
                 curve.append((step, score))
                 if on_eval is not None:
                     on_eval(step, score, last_losses)
-                tick = time.perf_counter()
-                eval_time += tick - now
+            if on_checkpoint is not None:
+                on_checkpoint({
+                    **identity,
+                    "step": step,
+                    "learner": learner.state_dict(),
+                    "sampler": sampler.generator.get_state(),
+                    "curve": [[s, v] for s, v in curve],
+                    "loss_history": [[s, dict(losses)] for s, losses in history],
+                    "last_losses": dict(last_losses),
+                    "loss_sum": loss_sum.detach().to("cpu", copy=True),
+                    "loss_count": loss_count,
+                })
             if bar is None and progress:  # not a terminal: plain log lines
                 line = f"iql update {step}/{config.num_updates}" + ("" if score is None else f" score {score:.4g}")
                 print(line + "".join(f" {k} {v:.4g}" for k, v in last_losses.items()), flush=True)
+            tick = time.perf_counter()
+            eval_time += tick - now
     _synchronize(device)
     train_time += time.perf_counter() - tick
     if bar is not None:
         bar.close()
+    trained = config.num_updates - start
     return IQLResult(
         policy=policy.snapshot("cpu"),
         curve=curve,
         losses=last_losses,
         loss_history=history,
-        updates_per_s=config.num_updates / train_time if train_time > 0 else float("nan"),
+        updates_per_s=trained / train_time if trained > 0 and train_time > 0 else float("nan"),
         train_time_s=train_time,
         eval_time_s=eval_time,
         matmul_dtype=str(getattr(learner, "matmul_dtype", torch.float32)).removeprefix("torch."),
+        resumed_from=start,
     )
+
+
+def _check_resumable(state: dict, identity: dict, num_updates: int) -> None:
+    """Refuse, in one line, a state that another run (data shape, config, seed, implementation) wrote."""
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ClarifyError(f"not an IQL checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    for key in ("implementation", "obs_dim", "act_dim", "seed"):
+        if state.get(key) != identity[key]:
+            raise ClarifyError(f"IQL checkpoint is from another run: {key} {state.get(key)!r} != {identity[key]!r}")
+    saved = state.get("config") or {}
+    changed = sorted(k for k in identity["config"] if saved.get(k) != identity["config"][k])
+    if changed:
+        raise ClarifyError(f"IQL checkpoint was written with another config: {', '.join(f'iql.{k}' for k in changed)}")
+    if not 0 <= int(state["step"]) <= num_updates:
+        raise ClarifyError(f"IQL checkpoint step {state['step']} is outside [0, {num_updates}]")
 
 
 def _validate(observations, actions, rewards, next_observations, terminals) -> tuple[np.ndarray, ...]:
@@ -911,9 +963,8 @@ def _validate(observations, actions, rewards, next_observations, terminals) -> t
     if n == 0 or arrays["observations"].ndim != 2 or arrays["actions"].ndim != 2:
         raise ClarifyError("train_iql: observations and actions must be non-empty 2-D arrays")
     if arrays["next_observations"].shape != arrays["observations"].shape:
-        raise ClarifyError(
-            f"train_iql: next_observations {arrays['next_observations'].shape} != observations {arrays['observations'].shape}"
-        )
+        shapes = arrays["next_observations"].shape, arrays["observations"].shape
+        raise ClarifyError(f"train_iql: next_observations {shapes[0]} != observations {shapes[1]}")
     for name, array in arrays.items():
         if len(array) != n:
             raise ClarifyError(f"train_iql: {name} has {len(array)} rows, observations has {n}")
@@ -930,14 +981,14 @@ def _validate(observations, actions, rewards, next_observations, terminals) -> t
     )
 
 
-def _progress_bar(total: int, progress: bool):
+def _progress_bar(total: int, initial: int, progress: bool):
     import sys
 
     if not progress or not sys.stderr.isatty():
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc="iql", unit="upd", mininterval=1.0)
+    return tqdm(total=total, initial=initial, desc="iql", unit="upd", mininterval=1.0)
 
 
 def _synchronize(device: torch.device) -> None:
