@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from clarify.nets.precision import cpu_bf16_support  # the project's one bf16 probe, re-exported here
+
 _ACTIVATIONS = {"relu": F.relu, "gelu": lambda x, inplace=False: F.gelu(x)}
 """Feed-forward activations by config name (each accepts ``inplace``)."""
 
@@ -136,22 +138,6 @@ def init_gpt_weights(module: nn.Module, generator: torch.Generator) -> None:
     elif isinstance(module, nn.LayerNorm):
         module.weight.fill_(1.0)
         module.bias.zero_()
-
-
-def cpu_bf16_support() -> str | None:
-    """The CPU's native bf16 matmul instructions: "amx_bf16", "avx512_bf16", or None."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split())
-                    for name in ("amx_bf16", "avx512_bf16"):
-                        if name in flags:
-                            return name
-                    return None
-    except OSError:
-        pass
-    return None
 
 
 def use_cpu_bf16(mode: str, device: torch.device) -> bool:
