@@ -29,11 +29,10 @@ import torch
 from scipy.stats import spearmanr
 
 from clarify.configs import resolve
-from clarify.embedding.diagnostics import embedding_diagnostics
 from clarify.feedback.queries import sample_queries
 from clarify.pipeline import Run
 from clarify.runs import write_json
-from clarify.selection.rejection import estimate_clarity_density, histogram_top
+from clarify.selection.diagnostics import pair_distances, round_diagnostics
 
 
 def parse_value(text: str):
@@ -76,15 +75,14 @@ class ProbedRun(Run):
         encoder = self.parts.encoder
         if encoder is None:
             return
-        z = encoder.embed(self.probe_pairs.ravel()).reshape(len(self.probe_pairs), 2, -1)
-        distances = np.linalg.norm(z[:, 0] - z[:, 1], axis=-1)
-        # The density the NEXT selection will use: the labels under the embedding just trained.
-        labelled = encoder.embed(self.buffer.queries.ravel()).reshape(len(self.buffer), 2, -1)
-        labelled_d = np.linalg.norm(labelled[:, 0] - labelled[:, 1], axis=-1)
-        top = histogram_top(np.concatenate([distances, labelled_d]), self.config.selection.density_range)
-        density = estimate_clarity_density(labelled_d, self.buffer.label != 2, top, self.config.selection.n_bins)
-        diag = embedding_diagnostics(distances, self.probe_gaps, self.scripted_teacher.skip_threshold, density,
-                                     norms=np.linalg.norm(z.reshape(-1, z.shape[-1]), axis=-1))
+        diag = {
+            key.removeprefix("embedding_"): value
+            for key, value in round_diagnostics(
+                encoder.embed, self.probe_pairs, self.probe_gaps, self.scripted_teacher.skip_threshold,
+                self.buffer.queries, self.buffer.label, self.config.selection,
+            ).items()
+        }
+        labelled_d, _ = pair_distances(encoder.embed, self.buffer.queries)
         # Issue 9.8: does the embedding's first principal component order segments by return?
         zs = encoder.embed(self.probe_segments)
         centred = zs - zs.mean(axis=0)

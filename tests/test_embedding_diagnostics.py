@@ -38,3 +38,26 @@ def test_degenerate_inputs():
     assert out["spearman"] is None and out["clear_auc"] == 0.5
     with pytest.raises(ValueError):
         embedding_diagnostics(np.ones(3), np.ones(4), 1.0)
+
+
+def test_round_diagnostics_rebuild_the_selectors_density():
+    from clarify.configs import SelectionConfig
+    from clarify.feedback.labels import Label
+    from clarify.selection.diagnostics import round_diagnostics
+
+    rng = np.random.default_rng(2)
+    position = rng.uniform(0, 1, 500)  # a 1-D "embedding" per segment start; the true return is 10 x position
+    embed = lambda starts: position[starts][:, None]  # noqa: E731
+    pairs = rng.integers(0, 500, size=(2000, 2))
+    gaps = 10 * np.abs(position[pairs[:, 0]] - position[pairs[:, 1]])
+    labelled = rng.integers(0, 500, size=(300, 2))
+    labelled_gaps = 10 * np.abs(position[labelled[:, 0]] - position[labelled[:, 1]])
+    labels = np.where(labelled_gaps >= 3.0, Label.EQUAL, Label.NO_COP)  # equal answers count as answered
+    out = round_diagnostics(embed, pairs, gaps, 3.0, labelled, labels, SelectionConfig(n_bins=8))
+    assert all(key.startswith("embedding_") for key in out)
+    assert out["embedding_spearman"] == pytest.approx(1.0)
+    assert out["embedding_mean_norm"] == pytest.approx(position[pairs.ravel()].mean())
+    assert out["embedding_accept_clarity"] > out["embedding_base_clarity"] + 0.2
+    assert len(out["embedding_bin_estimated_clear_share"]) == 8
+    before_any_label = round_diagnostics(embed, pairs, gaps, 3.0, labelled[:0], labels[:0], SelectionConfig())
+    assert "embedding_bin_count" not in before_any_label and before_any_label["embedding_clear_auc"] == 1.0
