@@ -10,8 +10,8 @@ policy on the random ones, L_rec + alpha L_pref + beta L_norm, backward, two cli
 steps, then the z* step (a second encoder pass on the pairs, no gradient).
 
 Sizes: ``paper`` is each config's defaults (the CLARIFY paper's appendix table); ``fast`` and
-``smoke`` are the profile values proposed in ``PROFILES`` below (to move into
-``clarify.configs``). Both models run on ``clarify.nets.transformer``; ``--bf16 both`` times fp32
+``smoke`` are the ``pt`` / ``oppo`` overrides of those profiles in ``clarify.configs.PROFILES``.
+Both models run on ``clarify.nets.transformer``; ``--bf16 both`` times fp32
 and CPU bf16 autocast. Rates are per CPU-second of this process (robust on a shared machine) and
 per wall-second, the median of ``--rounds`` rounds of ``--steps`` steps after one warm-up step.
 
@@ -30,43 +30,12 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from clarify.configs import PROFILES, OPPOConfig, PTConfig
 from clarify.data.dataset import OfflineDataset
 from clarify.data.segments import SegmentIndex
 from clarify.nets.transformer import cpu_bf16_support
-from clarify.policy.oppo import OPPOConfig, OPPOLearner
-from clarify.reward.pt import PTConfig, PTRewardModel
-
-PROFILES: dict[str, dict[str, dict]] = {
-    "pt": {
-        "paper": {},
-        "fast": {"embed_dim": 64, "n_heads": 2, "attention_dim": 64, "batch_size": 64, "epochs": 20, "bf16": "auto"},
-        "smoke": {"embed_dim": 32, "n_heads": 2, "attention_dim": 16, "batch_size": 32, "epochs": 3},
-    },
-    "oppo": {
-        "paper": {},
-        "fast": {
-            "hidden_dim": 64,
-            "n_layers": 2,
-            "n_heads": 2,
-            "batch_size": 32,
-            "recon_batch_size": 32,
-            "num_updates": 1000,
-            "eval_every": 250,
-            "warmup_steps": 100,
-            "bf16": "auto",
-        },
-        "smoke": {
-            "hidden_dim": 32,
-            "n_layers": 1,
-            "n_heads": 2,
-            "batch_size": 16,
-            "recon_batch_size": 16,
-            "num_updates": 20,
-            "eval_every": 10,
-            "warmup_steps": 5,
-        },
-    },
-}
+from clarify.policy.oppo import OPPOLearner
+from clarify.reward.pt import PTRewardModel
 
 
 def synthetic_dataset(episodes: int = 20, length: int = 500, obs_dim: int = 39, act_dim: int = 4) -> OfflineDataset:
@@ -156,7 +125,7 @@ def main() -> None:
     for name in models:
         for profile in profiles:
             for bf16 in precisions:
-                overrides = {**PROFILES[name][profile], "bf16": bf16}
+                overrides = {**PROFILES[profile].get(name, {}), "bf16": bf16}
                 if name == "pt":
                     step, used_bf16 = pt_step_fn(data, segments, replace(PTConfig(), **overrides))
                 else:
@@ -169,7 +138,7 @@ def main() -> None:
                 rates = measure(step, steps, args.rounds)
                 row = {"model": name, "profile": profile, "bf16": used_bf16, "steps": steps, **rates}
                 if name == "pt" and args.relabel and bf16 == precisions[0]:
-                    config = replace(PTConfig(), **PROFILES[name][profile])
+                    config = replace(PTConfig(), **PROFILES[profile].get(name, {}))
                     row["relabel_transitions_per_cpu_s"] = pt_relabel_rate(data, segments, config)
                 results.append(row)
                 if not args.json:
