@@ -66,6 +66,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from packaging.version import Version
 from torch.optim.adam import adam as functional_adam
 
 from clarify.configs import IQLConfig
@@ -431,7 +432,10 @@ class StackedIQL:
 
         # Adam: CORL's three optimisers as parameter groups (critic and value share one group when
         # their learning rates are equal; the actor's group is last, for the cosine schedule).
-        actor = [(k, ACTOR) for k in self._layers] + ([("log_std", slice(None))] if self.log_std is not None else [])
+        View = tuple[str, int | slice]  # a parameter's name, and the networks of it in the group
+        actor: list[View] = [(k, ACTOR) for k in self._layers]
+        actor += [("log_std", slice(None))] if self.log_std is not None else []
+        group_views: list[tuple[list[View], float]]
         if config.critic_lr == config.value_lr:
             group_views = [([(k, slice(Q1, VALUE + 1)) for k in self._layers], config.critic_lr)]
         else:
@@ -624,7 +628,7 @@ def _fused_adam_available(device: torch.device) -> bool:
         return False
 
 
-DIRECT_FUSED_ADAM_TORCH = ((2, 4), (3, 0))
+DIRECT_FUSED_ADAM_TORCH = ("2.4", "3.0")
 """Torch versions [from, to) on which ``_FusedAdam`` calls the private ``torch._fused_adam_`` op
 directly: its signature is unchanged from 2.4 (its first CPU version) through 2.13, and
 tests/test_iql.py holds its steps equal to ``torch.optim.Adam``'s."""
@@ -656,15 +660,19 @@ class _FusedAdam:
             group["steps"] = [self._step] * n if self.direct else [self._step.clone() for _ in range(n)]
 
     def step(self) -> None:
-        options = dict(amsgrad=False, beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, maximize=False)
         if self.direct:
             self._step += 1
-        for group in self.param_groups:
-            tensors = (group["params"], group["grads"], group["exp_avgs"], group["exp_avg_sqs"], [], group["steps"])
+        for g in self.param_groups:
             if self.direct:
-                torch._fused_adam_(*tensors, lr=group["lr"], **options)
+                torch._fused_adam_(
+                    g["params"], g["grads"], g["exp_avgs"], g["exp_avg_sqs"], [], g["steps"],
+                    lr=g["lr"], beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
+                )
             else:
-                functional_adam(*tensors, fused=self.fused, lr=group["lr"], **options)
+                functional_adam(
+                    g["params"], g["grads"], g["exp_avgs"], g["exp_avg_sqs"], [], g["steps"], fused=self.fused,
+                    lr=g["lr"], beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
+                )
 
     def state_dict(self) -> dict:
         steps = int(self.param_groups[0]["steps"][0].item()) if self.param_groups else 0
@@ -682,8 +690,8 @@ class _FusedAdam:
 
 
 def _direct_kernel_checked(device: torch.device) -> bool:
-    low, high = DIRECT_FUSED_ADAM_TORCH
-    if not low <= torch.__version__ < high:  # a TorchVersion compares with tuples
+    low, high = (Version(v) for v in DIRECT_FUSED_ADAM_TORCH)
+    if not low <= Version(torch.__version__) < high:
         return False
     probe = [torch.zeros(1, device=device) for _ in range(4)]
     try:
