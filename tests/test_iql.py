@@ -8,8 +8,10 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import clarify.nets.precision
+import clarify.policy.iql
 from clarify.errors import ClarifyError
 from clarify.policy.iql import (
     LOSS_NAMES,
@@ -233,6 +235,30 @@ def test_stacked_and_fast_steps_equal_reference_steps(config):
     # The hand-written path and autograd on the same stacked networks agree far more tightly.
     for name, value in fast.params.items():
         torch.testing.assert_close(value, stacked.params[name], rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_a_new_loss_is_a_forward_only_edit(monkeypatch):
+    """Replace ``iql_losses`` by a variant (Huber TD errors, a penalty on V): the fast learner's
+    gradients follow, equal to autograd's on the stacked learner. No gradient is written by hand."""
+    original = clarify.policy.iql.iql_losses
+
+    def variant(outputs, log_std, rewards, not_done, actions, **kw):
+        value_loss, _, actor_loss = original(outputs, log_std, rewards, not_done, actions, **kw)
+        target = rewards + not_done * kw["discount"] * outputs[6, 0].detach()
+        q_loss = (F.huber_loss(outputs[2, 0], target) + F.huber_loss(outputs[3, 0], target)) / 2
+        return value_loss + 0.1 * outputs[4, 0].square().mean(), q_loss, actor_loss
+
+    config, batch = IQLConfig(hidden_dim=32, **_EXACT), _batch()
+    plain = make_learner(OBS_DIM, ACT_DIM, config)
+    plain.compute_gradients(batch)
+    monkeypatch.setattr(clarify.policy.iql, "iql_losses", variant)
+    fast = make_learner(OBS_DIM, ACT_DIM, config)
+    stacked = make_learner(OBS_DIM, ACT_DIM, config, implementation="stacked")  # the same initial weights
+    torch.testing.assert_close(fast.compute_gradients(batch), stacked.compute_gradients(batch))
+    for name in fast.grads:
+        torch.testing.assert_close(fast.grads[name], stacked.grads[name], rtol=1e-5, atol=1e-7, msg=name)
+    assert not torch.allclose(fast.grads["w0"][2:5], plain.grads["w0"][2:5])  # the critics' and V's changed
+    torch.testing.assert_close(fast.grads["w0"][5], plain.grads["w0"][5])  # the actor's did not
 
 
 @pytest.mark.parametrize("direct", [True, False], ids=["private-kernel", "functional-adam"])
