@@ -50,7 +50,13 @@ BAD_OPTIONS = [
     (["--method", "mr", "--selection.selector", "rejection"], "trains no encoder"),
     (["--method", "mr", "--selection.selector", "density"], "trains no encoder"),
     (["--method", "oprl", "--reward.members", "1"], "disagreement"),
-    (["--method", "iql-gt", "--selection.selector", "uniform"], "asks no queries"),
+    (["--method", "iql-gt", "--selection.selector", "uniform"], "does not apply"),
+    (["--method", "lire", "--selection.selector", "uniform"], "does not apply"),
+    (["--method", "pt", "--selection.selector", "disagreement"], "disagreement"),
+    (["--method", "oppo", "--selection.selector", "rejection"], "trains no encoder"),
+    (["--pt.embed_dim", "30", "--pt.n_heads", "4"], "divisible"),
+    (["--listwise.comparisons_per_list", "0"], "comparisons"),
+    (["--oppo.alpha", "-1"], "oppo.alpha"),
     (["--no-such-option", "1"], "no-such-option"),
 ]
 

@@ -13,6 +13,7 @@ anything is written.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
@@ -23,13 +24,16 @@ from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.embedding.trainer import EncoderTrainer
 from clarify.errors import ClarifyError
+from clarify.feedback.listwise import ListwiseFeedback
 from clarify.feedback.oracle import GroundTruthReward
 from clarify.feedback.protocol import FeedbackProtocol
 from clarify.feedback.teacher import ScriptedTeacher
 from clarify.policy.base import PolicyLearner
 from clarify.policy.learners import IQLLearner
+from clarify.policy.oppo import OPPOLearner
 from clarify.reward.base import RewardModel
 from clarify.reward.ensemble import RewardTrainer
+from clarify.reward.pt import PTRewardModel
 from clarify.seeds import Seeds
 from clarify.selection import make_selector
 from clarify.selection.base import UniformSelector
@@ -48,11 +52,23 @@ class Ingredients:
 
 
 RewardFactory = Callable[[Ingredients], RewardModel]
+FeedbackFactory = Callable[[Ingredients], FeedbackProtocol]
 PolicyFactory = Callable[[Ingredients], PolicyLearner]
 
 
+# -- reward models -------------------------------------------------------------------------------
 def mlp_ensemble(x: Ingredients) -> RewardModel:
     return RewardTrainer(x.view, x.segments, x.config.reward, x.config.device, seed=x.seeds.int("reward"))
+
+
+def linear_bt_ensemble(x: Ingredients) -> RewardModel:
+    # LiRE's reward model: the same ensemble, trained with its linear Bradley-Terry loss (Table 10: "Linear").
+    config = dataclasses.replace(x.config.reward, loss="linear_bt")
+    return RewardTrainer(x.view, x.segments, config, x.config.device, seed=x.seeds.int("reward"))
+
+
+def preference_transformer(x: Ingredients) -> RewardModel:
+    return PTRewardModel(x.view, x.segments, x.config.pt, device=x.config.device, seed=x.seeds.int("reward"))
 
 
 def ground_truth(x: Ingredients) -> RewardModel:
@@ -60,8 +76,29 @@ def ground_truth(x: Ingredients) -> RewardModel:
     return GroundTruthReward(x.teacher)
 
 
+# -- feedback protocols --------------------------------------------------------------------------
+def pairwise(default_selector: str) -> FeedbackFactory:
+    """Rounds of M pairs chosen by a selector (``--selection.selector`` overrides the method's own)."""
+
+    def build(x: Ingredients) -> FeedbackProtocol:
+        selection = x.config.selection
+        return PairwiseSelection(make_selector(selection.selector or default_selector, selection),
+                                 UniformSelector(selection))
+
+    return build
+
+
+def listwise(x: Ingredients) -> FeedbackProtocol:
+    return ListwiseFeedback(x.config.listwise)
+
+
+# -- policy learners -----------------------------------------------------------------------------
 def iql(x: Ingredients) -> PolicyLearner:
     return IQLLearner(x.view, x.config.iql, x.config.device, seed=x.seeds.int("policy"))
+
+
+def oppo(x: Ingredients) -> PolicyLearner:
+    return OPPOLearner(x.view, x.segments, x.config.oppo, device=x.config.device, seed=x.seeds.int("policy"))
 
 
 @dataclass(frozen=True)
@@ -70,8 +107,8 @@ class Method:
     summary: str
     reward_model: RewardFactory | None
     """Builds the reward model (None: the method learns its policy from the labels directly)."""
-    selector: str | None
-    """Default selector of pairwise feedback (None: the method asks no queries)."""
+    feedback: FeedbackFactory | None
+    """Builds the feedback protocol (None: the method asks no queries)."""
     policy: PolicyFactory
     uses_encoder: bool = False
     """Trains CLARIFY's trajectory encoder each round."""
@@ -81,23 +118,26 @@ class Method:
 METHODS: dict[str, Method] = {
     m.name: m
     for m in [
-        Method("mr", "MLP reward ensemble, uniformly drawn queries (Markovian reward)", mlp_ensemble, "uniform", iql),
-        Method("oprl", "MLP reward ensemble, queries of maximal ensemble disagreement", mlp_ensemble, "disagreement",
-               iql, reference="Shin et al., 2023"),
+        Method("mr", "MLP reward ensemble, uniformly drawn queries (Markovian reward)",
+               mlp_ensemble, pairwise("uniform"), iql, reference="Lee et al., 2021 (B-Pref)"),
+        Method("pt", "Preference Transformer reward (causal transformer, preference attention), uniform queries",
+               preference_transformer, pairwise("uniform"), iql, reference="Kim et al., ICLR 2023"),
+        Method("oprl", "MLP reward ensemble, queries of maximal ensemble disagreement",
+               mlp_ensemble, pairwise("disagreement"), iql, reference="Shin et al., 2023"),
+        Method("lire", "listwise feedback: ranked lists by binary insertion (Q = 100), linear Bradley-Terry reward",
+               linear_bt_ensemble, listwise, iql, reference="Choi et al., ICML 2024"),
+        Method("oppo", "no reward model: hindsight embedding with a triplet preference loss, z*-conditioned policy",
+               None, pairwise("uniform"), oppo, reference="Kang et al., ICML 2023"),
         Method("clarify", "contrastive embedding + rejection sampling on embedding distance, then disagreement",
-               mlp_ensemble, "rejection", iql, uses_encoder=True, reference="this paper"),
+               mlp_ensemble, pairwise("rejection"), iql, uses_encoder=True, reference="Mu et al., ICML 2025"),
         Method("iql-gt", "IQL on the true reward (upper bound)", ground_truth, None, iql),
     ]
 }
-
-PLANNED = {"pt": "Preference Transformer", "lire": "LiRE listwise feedback", "oppo": "OPPO"}
 
 
 def get_method(name: str) -> Method:
     if name in METHODS:
         return METHODS[name]
-    if name in PLANNED:
-        raise ClarifyError(f"method {name!r} ({PLANNED[name]}) is not implemented yet; available: {', '.join(METHODS)}")
     raise ClarifyError(f"unknown method {name!r}; available: {', '.join(METHODS)}")
 
 
@@ -117,28 +157,22 @@ def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
     config = ingredients.config
     if config.device == "cuda" and not torch.cuda.is_available():
         raise ClarifyError("device 'cuda' requested but CUDA is not available here")
-    feedback = None
-    if method.selector is not None:
-        if budget < config.query_batch:
-            raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} queries")
-        selector = make_selector(config.selection.selector or method.selector, config.selection)
+    if method.feedback is not None and budget < config.query_batch:
+        raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} queries")
+    feedback = method.feedback(ingredients) if method.feedback else None
+    if config.selection.selector and not isinstance(feedback, PairwiseSelection):
+        raise ClarifyError(f"method {method.name!r} does not pick pairs with a selector; "
+                           "--selection.selector does not apply")
+    reward = method.reward_model(ingredients) if method.reward_model else None
+    if isinstance(feedback, PairwiseSelection):
+        selector = feedback.selector
         if selector.needs_embedding and not method.uses_encoder:
             raise ClarifyError(f"selector {selector.name!r} reads embeddings, but method {method.name!r} trains no encoder")
-        feedback = PairwiseSelection(selector, UniformSelector(config.selection))
-    elif config.selection.selector:
-        raise ClarifyError(f"method {method.name!r} asks no queries; --selection.selector does not apply")
-    reward = method.reward_model(ingredients) if method.reward_model else None
-    if feedback is not None and isinstance(feedback, PairwiseSelection) and feedback.selector.needs_disagreement:
-        _check_disagreement(reward, feedback.selector.name, method.name)
+        if selector.needs_disagreement and getattr(reward, "ensemble_size", 1) < 2:
+            raise ClarifyError(f"selector {selector.name!r} ranks by ensemble disagreement, but method {method.name!r} "
+                               "has no reward ensemble of 2 or more members")
     encoder = None
     if method.uses_encoder:
         encoder = EncoderTrainer(ingredients.view, ingredients.segments, config.encoder, device=config.device,
                                  seed=ingredients.seeds.int("encoder"))
     return Parts(method, reward, encoder, feedback, method.policy(ingredients))
-
-
-def _check_disagreement(reward: RewardModel | None, selector: str, method: str) -> None:
-    members = getattr(getattr(reward, "config", None), "members", 0)
-    if reward is None or members < 2:
-        raise ClarifyError(f"selector {selector!r} ranks by ensemble disagreement, but method {method!r} "
-                           "has no reward ensemble of 2 or more members")

@@ -206,11 +206,11 @@ class Run:
         budget is spent. A restart shows the same pending batch, not a new draw."""
         if self._pending is None and not self.budget_spent:
             parts = self.parts
-            assert parts.feedback is not None and parts.reward is not None
+            assert parts.feedback is not None
             context = SelectionContext(
                 self.segments,
                 self.buffer,
-                disagreement=parts.reward.disagreement,
+                disagreement=parts.reward.disagreement if parts.reward else None,
                 embed=parts.encoder.embed if parts.encoder else None,
             )
             remaining = self._round_target() - self._answered_in_round()
@@ -244,15 +244,18 @@ class Run:
     def _close_round(self) -> None:
         """Train on the round's labels (encoder, then reward model), log the round, checkpoint."""
         cfg, parts = self.config, self.parts
-        assert parts.feedback is not None and parts.reward is not None
+        assert parts.feedback is not None
         t0 = time.time()
         r = self.round_index
         encoder_losses = {}
         if parts.encoder is not None:
             steps = cfg.encoder.n_init_steps if r == 0 else cfg.encoder.n_emb_steps
             encoder_losses = parts.encoder.train(self.buffer, steps)
-        reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
-        self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
+        reward_stats = {}
+        if parts.reward is not None:
+            reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
+            self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
+        quality = self.quality or {"pair_accuracy": None, "return_spearman": None}
         round_labels = self.buffer.label[self.buffer.round == r]
         record = self.dir.log(
             "round",
@@ -261,7 +264,7 @@ class Run:
             batch_clarity_ratio=float(is_answered(round_labels).mean()),
             clarity_ratio=self.buffer.counts()["clarity_ratio"],
             **reward_stats,
-            **{f"heldout_{k}": v for k, v in self.quality.items()},
+            **{f"heldout_{k}": v for k, v in quality.items()},
             **{f"encoder_{k}": v for k, v in encoder_losses.items()},
             **parts.feedback.round_metrics(),
             seconds=time.time() - t0,
@@ -274,7 +277,7 @@ class Run:
         self._save_progress()
         if self._bar is not None:
             self._bar.update(1)
-            self._bar.set_postfix(clear=f"{record['batch_clarity_ratio']:.2f}", acc=self.quality["pair_accuracy"])
+            self._bar.set_postfix(clear=f"{record['batch_clarity_ratio']:.2f}", acc=quality["pair_accuracy"])
 
     def _heldout(self) -> tuple[np.ndarray, np.ndarray]:
         if self._heldout_cache is None:
@@ -286,8 +289,9 @@ class Run:
     def learn_reward(self) -> dict:
         """Label rounds with this run's teacher until the budget is spent; returns the held-out reward metrics."""
         parts = self.parts
-        if parts.feedback is None or parts.reward is None:
-            return {"pair_accuracy": None, "return_spearman": None}
+        no_reward = {"pair_accuracy": None, "return_spearman": None}
+        if parts.feedback is None:
+            return no_reward
         from tqdm.auto import tqdm
 
         n_rounds = -(-self.budget // self.config.query_batch)
@@ -299,9 +303,11 @@ class Run:
         finally:
             self._bar.close()
             self._bar = None
-        save_torch(self.dir.checkpoints / "reward.pt", parts.reward.state_dict())
         if parts.encoder is not None:
             save_torch(self.dir.checkpoints / "encoder.pt", parts.encoder.state_dict())
+        if parts.reward is None:  # the method learns its policy from the labels (OPPO)
+            return no_reward
+        save_torch(self.dir.checkpoints / "reward.pt", parts.reward.state_dict())
         if self.quality is None:  # resumed with every round already closed
             self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
         return self.quality

@@ -29,28 +29,14 @@ linear-BT losses are symmetric under swapping a pair and its label, so orientati
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 
+from clarify.configs import ListwiseConfig
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
 from clarify.feedback.queries import sample_queries
-
-
-@dataclass
-class ListwiseConfig:
-    """LiRE's listwise feedback settings; defaults are the CLARIFY paper's (Table 10)."""
-
-    comparisons_per_list: int = 100
-    """Q: the comparisons one ranked list may use before a new list starts (Q = 1 is pairwise MR)."""
-    use_equal_pairs: bool = False
-    """Also train on the pairs inside one group as "equal" (0.5/0.5) targets, as LiRE does."""
-
-    def __post_init__(self) -> None:
-        if self.comparisons_per_list < 1:
-            raise ClarifyError(f"comparisons per list must be >= 1, got {self.comparisons_per_list}")
 
 
 class ListwiseFeedback:

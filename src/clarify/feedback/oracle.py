@@ -13,6 +13,8 @@ from clarify.feedback.teacher import ScriptedTeacher
 
 
 class GroundTruthReward:
+    ensemble_size = 1
+
     def __init__(self, teacher: ScriptedTeacher):
         self._teacher = teacher
 

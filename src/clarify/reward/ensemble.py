@@ -103,6 +103,11 @@ class RewardTrainer:
         """LiRE's linear Bradley-Terry preference model instead of Eq. 2's softmax."""
 
     # -- predictions ---------------------------------------------------------------------------
+    @property
+    def ensemble_size(self) -> int:
+        """Members whose disagreement the OPRL / CLARIFY selectors rank by."""
+        return self.config.members
+
     def segment_returns(self, starts: torch.Tensor) -> torch.Tensor:
         """Per-member predicted returns of segments; ``starts`` ``(members, n)`` or ``(n,)`` → ``(members, n)``."""
         rows = starts.unsqueeze(-1) + self._offsets  # (..., n, H)
