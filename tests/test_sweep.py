@@ -185,7 +185,8 @@ def test_sweep_survives_a_kill_and_resumes(tmp_path):
         assert any(e["event"] == "resume" for e in events)
         assert sorted(e["round"] for e in events if e["event"] == "round") == [0, 1, 2]
     log = [json.loads(line) for line in (out / "cells.jsonl").read_text().splitlines()]
-    assert sum(r["status"] == "finished" for r in log) == 8
+    assert {r["cell"] for r in log if r["status"] in ("finished", "skipped")} == set(after)
+    assert not any(r["status"] == "failed" for r in log)
 
     again = subprocess.run(command, env=child_env(), capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "8 finished before, 0 to run" in again.stdout

@@ -12,8 +12,8 @@ anything is written, so a bad grid fails in one line and leaves nothing behind. 
 - a cell whose ``summary.json`` exists is skipped; an interrupted one is resumed by the pipeline
   from its last checkpoint; a failed one gets ``error.json`` (its error and traceback) and does not
   stop the others (a later call retries it);
-- ``cells.jsonl`` logs when each cell is submitted, finishes or fails (the sweep's history; a report does not
-  need it: the run directories hold the results).
+- ``cells.jsonl`` logs when each cell is submitted, finishes, fails or is skipped as finished before (the
+  sweep's history; a report does not need it: the run directories hold the results).
 
 Layout::
 
@@ -219,10 +219,6 @@ class Cell:
     overrides: tuple[tuple[str, Any], ...]
     data: DataSpec
     path: str = ""
-
-    @property
-    def name(self) -> str:
-        return self.path
 
     def config(self) -> RunConfig:
         return resolve(self.profile, _cell_settings(self.to_dict()))
@@ -956,6 +952,8 @@ def run_sweep(
             state = _finished_state(root, cell)
             if state == "finished":
                 skipped.append(cell.path)
+                # Also when the sweep died between a summary and its "finished" line: the log stays complete.
+                _log_cell(root, cell=cell.path, status="skipped", reason="finished before")
             elif state is not None:
                 failed[cell.path] = state
                 record_failure(root / cell.path, cell.to_dict(), state)
