@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo lint test test-fast bench clean
+.PHONY: install demo browser lint test test-fast bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,11 +20,16 @@ install: $(STAMP)
 demo: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/clarify demo
 
+# The labelling page's end-to-end test drives Debian's Chromium (no browser download).
+browser:
+	@test -x /usr/bin/chromium || { I='apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium'; \
+	  if [ "$$(id -u)" = 0 ]; then sh -c "$$I"; else sudo sh -c "$$I"; fi; }
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(VENV)/bin/mypy
 
-test: lint
+test: lint browser
 	MUJOCO_GL=egl $(PY) -m pytest -q
 
 test-fast: $(STAMP)

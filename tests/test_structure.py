@@ -26,6 +26,7 @@ BELOW = {
     "report": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline",
                "sweep"},
     "sweep": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
+    "label_app": {"tasks", "data", "feedback", "pipeline"},
 }
 """What each room may import besides the foundation (rooms not listed, such as cli and demo, may import anything)."""
 

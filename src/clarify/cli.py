@@ -188,6 +188,11 @@ def cmd_train(argv: list[str]) -> int:
     from clarify.report import format_summary, plot_run
 
     args = parse_train(argv)
+    from clarify.label_app import is_human_run
+
+    if is_human_run(args.out):
+        raise ClarifyError(f"{args.out} is a human-labelled run: continue it with `clarify label serve --run "
+                           f"{args.out}` and finish it with `clarify label train {args.out}`")
     run = Run(args.config, args.dataset, args.out, progress=not args.json, profile=args.profile)
     finished_before = run.dir.summary.is_file()
     summary = run.execute()
@@ -228,6 +233,48 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise ClarifyError("--seeds and --workers must be >= 1")
     run_demo(Path(args.out or "runs/demo"), tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
              seeds=args.seeds, profile=args.profile, workers=args.workers, skip_rate=args.skip_rate)
+    return 0
+
+
+# -- human labelling ---------------------------------------------------------------------------
+def cmd_label_serve(args: argparse.Namespace) -> int:
+    from clarify.label_app import serve
+
+    config = None
+    if not (Path(args.run) / "config.json").is_file():
+        missing = [flag for flag, value in (("--task", args.task), ("--method", args.method), ("--dataset", args.dataset))
+                   if value is None]
+        if missing:
+            raise ClarifyError(f"{args.run} holds no run yet: a new human run needs {', '.join(missing)}")
+        config = resolve(args.profile, {"task": args.task, "method": args.method, "seed": args.seed,
+                                        "feedback": args.feedback, "query_batch": args.query_batch})
+    serve(args.run, host=args.host, port=args.port, token=args.token, config=config, dataset=args.dataset,
+          profile=args.profile if config is not None else None, video_size=args.video_size)
+    return 0
+
+
+def cmd_label_export(args: argparse.Namespace) -> int:
+    from clarify.label_app import export
+
+    print(f"wrote {export(args.run_dir)}")
+    return 0
+
+
+def cmd_label_train(args: argparse.Namespace) -> int:
+    from clarify.label_app import train_policy
+    from clarify.report import format_summary
+
+    summary = train_policy(args.run_dir, progress=True)
+    print(format_summary(summary, args.run_dir))
+    return 0
+
+
+def cmd_label_calibrate(args: argparse.Namespace) -> int:
+    from clarify.label_app import calibrate
+
+    calibrate(args.task, args.dataset, args.out, host=args.host, port=args.port, token=args.token,
+              segment_length=args.segment_length, pairs_per_rd=args.pairs_per_rd, seed=args.seed,
+              video_size=args.video_size)
     return 0
 
 
@@ -333,6 +380,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-rate", type=float, default=0.5, help="teacher skip rate epsilon (default: 0.5)")
     p.add_argument("--workers", type=int, default=2, help="runs trained at the same time (default: 2)")
     p.set_defaults(func=cmd_demo)
+
+    label = sub.add_parser("label", help="real human feedback: the labelling web app, export, calibration")
+    lsub = label.add_subparsers(dest="label_command", required=True, metavar="LABEL_COMMAND")
+
+    def add_server_options(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--host", default="127.0.0.1", help="bind address (default: 127.0.0.1; others need --token)")
+        q.add_argument("--port", type=int, default=8000, help="port (default: 8000)")
+        q.add_argument("--token", default=None, help="secret every request must carry (required off localhost)")
+        q.add_argument("--video-size", type=int, default=256, help="video frame size in pixels (default: 256)")
+
+    q = lsub.add_parser("serve", help="start (or resume) a run whose teacher is a person, and serve its page")
+    q.add_argument("--run", required=True, help="run directory (new or existing)")
+    q.add_argument("--task", help="new runs: the task")
+    q.add_argument("--method", help="new runs: the method choosing the queries (e.g. clarify, oprl, mr)")
+    q.add_argument("--dataset", help="new runs: the dataset .h5 file")
+    q.add_argument("--profile", default="fast", choices=list(PROFILES), help="new runs: profile (default: fast)")
+    q.add_argument("--feedback", type=int, default=100, help="new runs: labels in all (default: 100, the paper's)")
+    q.add_argument("--query-batch", type=int, default=20, help="new runs: labels per batch M (default: 20)")
+    q.add_argument("--seed", type=int, default=0, help="new runs: seed (default: 0)")
+    add_server_options(q)
+    q.set_defaults(func=cmd_label_serve)
+    q = lsub.add_parser("export", help="write labels.npz (the run contract) from a human run's answer database")
+    q.add_argument("run_dir")
+    q.set_defaults(func=cmd_label_export)
+    q = lsub.add_parser("train", help="train and evaluate the policy of a fully labelled human run")
+    q.add_argument("run_dir")
+    q.set_defaults(func=cmd_label_train)
+    q = lsub.add_parser("calibrate", help="fit the scripted teacher's skip rate to a person's answers")
+    q.add_argument("--task", required=True)
+    q.add_argument("--dataset", required=True)
+    q.add_argument("--out", required=True, help="folder for calibration-<labeler>.json and the figure")
+    q.add_argument("--segment-length", type=int, default=50, help="steps per segment (default: 50)")
+    q.add_argument("--pairs-per-rd", type=int, default=20, help="pairs per return difference (default: 20)")
+    q.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default: 0)")
+    add_server_options(q)
+    q.set_defaults(func=cmd_label_calibrate)
 
     p = sub.add_parser("sweep", help="a grid of runs: tasks x methods x seeds x skip rates x settings, local or Ray")
     p.add_argument("--tasks", help="comma-separated tasks")
