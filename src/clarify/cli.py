@@ -20,7 +20,9 @@ from clarify.errors import ClarifyError
 
 
 def _print_json(payload: dict) -> None:
-    print(json.dumps(payload, indent=None, default=str))
+    from clarify.runs import jsonable
+
+    print(json.dumps(jsonable(payload), indent=None, default=str, allow_nan=False))
 
 
 # -- tasks -------------------------------------------------------------------------------------

@@ -512,9 +512,10 @@ PROFILES: dict[str, dict[str, Any]] = {
             "n_init_steps": 400, "n_emb_steps": 40, "bf16": "auto",
         },
         "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10, "matmul_precision": "auto"},
-        "pt": {"embed_dim": 64, "attention_dim": 64, "batch_size": 64, "epochs": 20, "bf16": "auto"},
-        "oppo": {"hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 64, "recon_batch_size": 64,
-                 "num_updates": 20000, "eval_every": 5000, "warmup_steps": 2000, "bf16": "auto"},
+        # PT: ~960 steps a run, 1.5-3 CPU-minutes; OPPO: ~4 CPU-minutes (benchmarks/baselines_throughput.py).
+        "pt": {"embed_dim": 64, "attention_dim": 64, "n_heads": 2, "batch_size": 64, "epochs": 20, "bf16": "auto"},
+        "oppo": {"hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
+                 "num_updates": 1000, "eval_every": 250, "warmup_steps": 100, "bf16": "auto"},
     },
     # Seconds, for tests.
     "smoke": {
@@ -529,7 +530,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32, "log_every": 50},
         "pt": {"embed_dim": 32, "attention_dim": 32, "n_heads": 2, "batch_size": 32, "epochs": 2},
         "oppo": {"hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
-                 "num_updates": 200, "eval_every": 100, "warmup_steps": 10},
+                 "num_updates": 50, "eval_every": 25, "warmup_steps": 10},
     },
 }
 ProfileName = Literal["paper", "fast", "smoke"]

@@ -39,6 +39,7 @@ from clarify.policy.evaluate import PolicyEvaluator
 from clarify.reward.base import RewardModel
 from clarify.runs import RunDir, file_digest, save_npz, save_torch
 from clarify.seeds import Seeds
+from clarify.selection.diagnostics import round_diagnostics
 from clarify.selection.types import SelectionContext
 from clarify.tasks import get_task
 
@@ -118,7 +119,7 @@ class Run:
         self.closed_rounds = 0
         self._pending: np.ndarray | None = None
         self.quality: dict | None = None
-        self._heldout_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._heldout_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._payload = self._config_payload()
         self._writer: Any = None
         self._bar: Any = None
@@ -256,6 +257,9 @@ class Run:
             reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
             self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
         quality = self.quality or {"pair_accuracy": None, "return_spearman": None}
+        diagnostics = {}
+        if parts.encoder is not None:
+            diagnostics = self._embedding_diagnostics(parts.encoder.embed)
         round_labels = self.buffer.label[self.buffer.round == r]
         record = self.dir.log(
             "round",
@@ -267,6 +271,7 @@ class Run:
             **{f"heldout_{k}": v for k, v in quality.items()},
             **{f"encoder_{k}": v for k, v in encoder_losses.items()},
             **parts.feedback.round_metrics(),
+            **diagnostics,
             seconds=time.time() - t0,
         )
         for key in ("batch_clarity_ratio", "reward_loss", "heldout_pair_accuracy", "heldout_return_spearman"):
@@ -280,11 +285,25 @@ class Run:
             self._bar.set_postfix(clear=f"{record['batch_clarity_ratio']:.2f}", acc=quality["pair_accuracy"])
 
     def _heldout(self) -> tuple[np.ndarray, np.ndarray]:
+        """Held-out pairs the teacher would not skip and held-out segments (for pair accuracy, return Spearman)."""
         if self._heldout_cache is None:
             cfg = self.config
-            self._heldout_cache = heldout_queries(self.segments, self.scripted_teacher, self.seeds.rng("heldout"),
-                                                  cfg.heldout_pairs, cfg.heldout_segments)
-        return self._heldout_cache
+            rng = self.seeds.rng("heldout")
+            pairs, segments = heldout_queries(self.segments, self.scripted_teacher, rng, cfg.heldout_pairs,
+                                              cfg.heldout_segments)
+            # Uniform pairs, clear or not, for the embedding diagnostics (drawn after the others).
+            self._heldout_cache = (pairs, segments, sample_queries(self.segments, rng, cfg.heldout_pairs))
+        return self._heldout_cache[:2]
+
+    def _embedding_diagnostics(self, embed) -> dict:
+        """Issue 13.1: does embedding distance still predict clarity? (evaluation: true return gaps)."""
+        self._heldout()
+        assert self._heldout_cache is not None
+        uniform = self._heldout_cache[2]
+        returns = self.scripted_teacher.segment_returns(uniform.ravel()).reshape(-1, 2)
+        return round_diagnostics(embed, uniform, np.abs(returns[:, 0] - returns[:, 1]),
+                                 self.scripted_teacher.skip_threshold, self.buffer.queries, self.buffer.label,
+                                 self.config.selection)
 
     def learn_reward(self) -> dict:
         """Label rounds with this run's teacher until the budget is spent; returns the held-out reward metrics."""

@@ -121,6 +121,9 @@ def plot_run(root: str | Path) -> list[Path]:
 
     if (run.checkpoints / "encoder.pt").is_file() and run.config.is_file():
         written.append(plot_embedding(run, plt))
+    diagnostics = plot_embedding_diagnostics(run, plt)
+    if diagnostics is not None:
+        written.append(diagnostics)
     return written
 
 

@@ -118,26 +118,26 @@ def atomic_write(path: PathLike, write: Callable[[Path], object]) -> Path:
     return path
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """JSON-ready copy: NaN/inf → null, tuples → lists, numpy/torch scalars and arrays → Python values."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, os.PathLike):
         return os.fspath(value)
     if hasattr(value, "tolist") and callable(value.tolist):  # numpy / torch scalars and arrays
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if hasattr(value, "item") and callable(value.item):
-        return _jsonable(value.item())
+        return jsonable(value.item())
     return value
 
 
 def write_json(path: PathLike, payload: Any) -> Path:
     """Atomic JSON write (NaN and inf written as null, so the file is strict JSON)."""
-    text = json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n"
+    text = json.dumps(jsonable(payload), indent=2, allow_nan=False) + "\n"
     return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
@@ -425,7 +425,7 @@ def _same_leaf(a: Any, b: Any) -> bool:
 
 def _without(payload: dict, ignore: Iterable[str]) -> dict:
     """``payload`` as JSON would store it, minus the dotted keys in ``ignore``."""
-    result = json.loads(json.dumps(_jsonable(payload), allow_nan=False))
+    result = json.loads(json.dumps(jsonable(payload), allow_nan=False))
     for dotted in ignore:
         *parents, last = dotted.split(".")
         node = result
@@ -551,7 +551,7 @@ class RunDir:
         if not self._metrics_repaired:
             self.repair_metrics()
         record = {"event": event, "time": round(time.time(), 3), **fields}
-        line = json.dumps(_jsonable(record), allow_nan=False) + "\n"
+        line = json.dumps(jsonable(record), allow_nan=False) + "\n"
         try:
             with self.metrics.open("a") as f:
                 f.write(line)
@@ -615,7 +615,7 @@ class RunDir:
 
     def rewrite_metrics(self, records: Iterable[dict]) -> Path:
         """Replace metrics.jsonl by ``records`` atomically (used on resume to de-duplicate)."""
-        text = "".join(json.dumps(_jsonable(r), allow_nan=False) + "\n" for r in records)
+        text = "".join(json.dumps(jsonable(r), allow_nan=False) + "\n" for r in records)
         self._metrics_repaired = True
         return atomic_write(self.metrics, lambda tmp: tmp.write_text(text))
 

@@ -46,7 +46,7 @@ from typing import Any
 
 from clarify.configs import PROFILES, RunConfig, as_dict, resolve
 from clarify.errors import ClarifyError
-from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, _jsonable, read_json, write_json
+from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, jsonable, read_json, write_json
 
 SWEEP_FILE = "sweep.json"
 CELLS_LOG = "cells.jsonl"
@@ -288,7 +288,7 @@ def expand(blocks: Iterable[Block]) -> list[Cell]:
 def _with_paths(cells: list[Cell]) -> list[Cell]:
     """Give each cell a directory that names what varies over the grid."""
     def varies(get: Callable[[Cell], Any]) -> bool:
-        return len({json.dumps(_jsonable(get(c)), sort_keys=True) for c in cells}) > 1
+        return len({json.dumps(jsonable(get(c)), sort_keys=True) for c in cells}) > 1
 
     def varies_within_a_task(get: Callable[[Cell], Any]) -> bool:  # a task's quality and source are its own
         return any(len({get(c) for c in cells if c.task == task}) > 1 for task in {c.task for c in cells})
@@ -534,7 +534,7 @@ def grid_payload(grid: Grid) -> dict[str, Any]:
 
 
 def _cell_keys(payload: dict) -> dict[str, str]:
-    return {c["path"]: json.dumps(_jsonable(c), sort_keys=True) for c in payload.get("cells", [])}
+    return {c["path"]: json.dumps(jsonable(c), sort_keys=True) for c in payload.get("cells", [])}
 
 
 def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str]) -> bool:
@@ -885,7 +885,7 @@ class SweepResult:
 
 
 def _log_cell(root: Path, **record: Any) -> None:
-    line = json.dumps(_jsonable({"time": _now(), **record})) + "\n"
+    line = json.dumps(jsonable({"time": _now(), **record})) + "\n"
     with contextlib.suppress(OSError), open(root / CELLS_LOG, "a") as f:
         f.write(line)
         f.flush()
