@@ -100,9 +100,9 @@ class EncoderTrainer:
         self.model = EncoderDecoder(view.observations.shape[1], view.actions.shape[1], config, init_generator)
         self.model.to(self.device)
         self.dropout_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
-        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
         self.optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay, **fused
+            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay,
+            fused=True if self.device.type in ("cpu", "cuda") else None,
         )
         self.use_bf16 = self.device.type == "cpu" and (
             config.bf16 == "on" or (config.bf16 == "auto" and cpu_bf16_support() is not None)
@@ -156,8 +156,8 @@ class EncoderTrainer:
 
             iterator = tqdm(iterator, desc="encoder", unit="step", leave=False)
         for _ in iterator:
-            recon_starts = self.segments.sample(self.np_rng, config.recon_batch_size)
-            recon_starts = torch.as_tensor(recon_starts, device=self.device)
+            recon_draw = self.segments.sample(self.np_rng, config.recon_batch_size)
+            recon_starts = torch.as_tensor(recon_draw, device=self.device)
             if n_labelled:
                 picked = torch.as_tensor(self.np_rng.integers(n_labelled, size=config.batch_size), device=self.device)
                 starts = torch.cat([recon_starts, start0[picked], start1[picked]])

@@ -93,6 +93,7 @@ def estimate_clarity_density(
 
     rho_1 = normalised(np.maximum(0.0, share - (1.0 - share)))
     rho_2 = normalised(share / (1.0 - share))
+    assert rho_2 is not None  # share > 0 everywhere (smoothed), so the ratio has positive mass
     if rho_1 is None:  # rho_clr <= rho_amb everywhere: only the ratio term carries information
         return ClarityDensity(edges, clear_counts, no_cop_counts, share, rho_2, "ratio_only")
     return ClarityDensity(edges, clear_counts, no_cop_counts, share, 0.5 * (rho_1 + rho_2), "paper")
