@@ -14,7 +14,8 @@ BF16_INSTRUCTIONS = ("amx_bf16", "avx512_bf16")
 def cpu_bf16_support() -> str | None:
     """The CPU's native bf16 dot-product instructions usable by PyTorch: "amx_bf16", "avx512_bf16", or None.
 
-    With either, oneDNN runs bf16 matmuls well above fp32 speed (the encoder's step 1.6-2.4x faster,
+    With either, oneDNN runs bf16 matmuls well above fp32 speed (IQL's fast update about 1.4x on a
+    2-core Xeon with AMX, benchmarks/iql_throughput.py; the encoder's step 1.6-2.4x on an AMD EPYC,
     benchmarks/encoder_throughput.py).
     Without them PyTorch emulates bf16, which is slower than fp32, so every "auto" setting stays fp32.
     """
