@@ -9,7 +9,6 @@ from clarify.cli import main
 from clarify.configs import PROFILES, RunConfig, resolve
 from clarify.data import save_dataset
 from clarify.errors import ClarifyError
-
 from conftest import synthetic_dataset
 
 

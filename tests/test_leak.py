@@ -15,7 +15,6 @@ from clarify.configs import resolve
 from clarify.data import SegmentIndex, save_dataset
 from clarify.feedback import ScriptedTeacher
 from clarify.pipeline import Run
-
 from conftest import synthetic_dataset
 
 

@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from clarify.cli import main
-from clarify.data import SegmentIndex, save_dataset
 from clarify.configs import TeacherConfig, resolve
+from clarify.data import SegmentIndex, save_dataset
 from clarify.feedback import ScriptedTeacher
 from clarify.pipeline import Run
 from clarify.runs import RunDir
-
 from conftest import synthetic_dataset
 
 pytestmark = pytest.mark.slow

@@ -33,7 +33,10 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({"tasks": rows})
         return 0
-    header = f"{'task':<18}{'suite':<11}{'env id':<22}{'obs':>4}{'act':>4}{'horizon':>8}  {'metric':<13}{'quality':>8}{'feedback':>9}"
+    header = (
+        f"{'task':<18}{'suite':<11}{'env id':<22}{'obs':>4}{'act':>4}{'horizon':>8}  "
+        f"{'metric':<13}{'quality':>8}{'feedback':>9}"
+    )
     print(header)
     print("-" * len(header))
     for r in rows:
@@ -83,13 +86,27 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
     if args.source == "sac":
         from clarify.data.sac import generate_sac_file
 
-        dataset = generate_sac_file(spec.name, out, quality=args.quality, steps=args.steps, seed=args.seed,
-                                    device=args.device, progress=not args.json)
+        dataset = generate_sac_file(
+            spec.name,
+            out,
+            quality=args.quality,
+            steps=args.steps,
+            seed=args.seed,
+            device=args.device,
+            progress=not args.json,
+        )
     else:
         from clarify.data.scripted import generate_scripted_file
 
-        dataset = generate_scripted_file(spec.name, out, quality=args.quality, episodes=args.episodes, seed=args.seed,
-                                         workers=args.workers, progress=not args.json)
+        dataset = generate_scripted_file(
+            spec.name,
+            out,
+            quality=args.quality,
+            episodes=args.episodes,
+            seed=args.seed,
+            workers=args.workers,
+            progress=not args.json,
+        )
     info = dataset.info() | {"no_cop_share": no_cop_share(dataset), "path": str(out)}
     return _report(info, out, args.json)
 
@@ -171,7 +188,9 @@ def parse_train(argv: list[str]) -> TrainArgs:
     if profile not in PROFILES:
         raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     default = TrainArgs(
-        dataset=tyro.MISSING, out=tyro.MISSING, profile=profile,  # type: ignore[arg-type]
+        dataset=tyro.MISSING,
+        out=tyro.MISSING,
+        profile=profile,  # type: ignore[arg-type]
         config=dataclasses.replace(resolve(profile), task=tyro.MISSING, method=tyro.MISSING),  # type: ignore[arg-type]
     )
     errors = io.StringIO()
@@ -193,8 +212,10 @@ def cmd_train(argv: list[str]) -> int:
     from clarify.label_app import is_human_run
 
     if is_human_run(args.out):
-        raise ClarifyError(f"{args.out} is a human-labelled run: continue it with `clarify label serve --run "
-                           f"{args.out}` and finish it with `clarify label train {args.out}`")
+        raise ClarifyError(
+            f"{args.out} is a human-labelled run: continue it with `clarify label serve --run "
+            f"{args.out}` and finish it with `clarify label train {args.out}`"
+        )
     run = Run(args.config, args.dataset, args.out, progress=not args.json, profile=args.profile)
     finished_before = run.dir.summary.is_file()
     summary = run.execute()
@@ -233,8 +254,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.seeds < 1 or args.workers < 1:
         raise ClarifyError("--seeds and --workers must be >= 1")
-    run_demo(Path(args.out or "runs/demo"), tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
-             seeds=args.seeds, profile=args.profile, workers=args.workers, skip_rate=args.skip_rate)
+    run_demo(
+        Path(args.out or "runs/demo"),
+        tasks=tuple(args.tasks.split(",")),
+        methods=tuple(args.methods.split(",")),
+        seeds=args.seeds,
+        profile=args.profile,
+        workers=args.workers,
+        skip_rate=args.skip_rate,
+    )
     return 0
 
 
@@ -244,14 +272,33 @@ def cmd_label_serve(args: argparse.Namespace) -> int:
 
     config = None
     if not (Path(args.run) / "config.json").is_file():
-        missing = [flag for flag, value in (("--task", args.task), ("--method", args.method), ("--dataset", args.dataset))
-                   if value is None]
+        missing = [
+            flag
+            for flag, value in (("--task", args.task), ("--method", args.method), ("--dataset", args.dataset))
+            if value is None
+        ]
         if missing:
             raise ClarifyError(f"{args.run} holds no run yet: a new human run needs {', '.join(missing)}")
-        config = resolve(args.profile, {"task": args.task, "method": args.method, "seed": args.seed,
-                                        "feedback": args.feedback, "query_batch": args.query_batch})
-    serve(args.run, host=args.host, port=args.port, token=args.token, config=config, dataset=args.dataset,
-          profile=args.profile if config is not None else None, video_size=args.video_size)
+        config = resolve(
+            args.profile,
+            {
+                "task": args.task,
+                "method": args.method,
+                "seed": args.seed,
+                "feedback": args.feedback,
+                "query_batch": args.query_batch,
+            },
+        )
+    serve(
+        args.run,
+        host=args.host,
+        port=args.port,
+        token=args.token,
+        config=config,
+        dataset=args.dataset,
+        profile=args.profile if config is not None else None,
+        video_size=args.video_size,
+    )
     return 0
 
 
@@ -274,9 +321,18 @@ def cmd_label_train(args: argparse.Namespace) -> int:
 def cmd_label_calibrate(args: argparse.Namespace) -> int:
     from clarify.label_app import calibrate
 
-    calibrate(args.task, args.dataset, args.out, host=args.host, port=args.port, token=args.token,
-              segment_length=args.segment_length, pairs_per_rd=args.pairs_per_rd, seed=args.seed,
-              video_size=args.video_size)
+    calibrate(
+        args.task,
+        args.dataset,
+        args.out,
+        host=args.host,
+        port=args.port,
+        token=args.token,
+        segment_length=args.segment_length,
+        pairs_per_rd=args.pairs_per_rd,
+        seed=args.seed,
+        video_size=args.video_size,
+    )
     return 0
 
 
@@ -284,17 +340,35 @@ def cmd_label_calibrate(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     from clarify.sweep import build_grid, run_sweep
 
-    grid = build_grid(tasks=args.tasks, methods=args.methods, seeds=args.seeds, skip_rates=args.skip_rates,
-                      feedback=args.feedback, profile=args.profile, sets=args.set, preset=args.preset,
-                      source=args.source, quality=args.quality, episodes=args.episodes, steps=args.steps,
-                      data_seed=args.data_seed)
+    grid = build_grid(
+        tasks=args.tasks,
+        methods=args.methods,
+        seeds=args.seeds,
+        skip_rates=args.skip_rates,
+        feedback=args.feedback,
+        profile=args.profile,
+        sets=args.set,
+        preset=args.preset,
+        source=args.source,
+        quality=args.quality,
+        episodes=args.episodes,
+        steps=args.steps,
+        data_seed=args.data_seed,
+    )
     if args.dry_run:
         print("\n".join([*(f"note: {n}" for n in grid.notes), *(c.path for c in grid.cells)]))
         print(f"{len(grid.cells)} cells; nothing written")
         return 0
-    result = run_sweep(grid, args.out, backend=args.backend, workers=args.workers, ray_address=args.ray_address,
-                       ray_temp_dir=args.ray_temp_dir, cpus_per_cell=args.cpus_per_cell,
-                       gpus_per_cell=args.gpus_per_cell)
+    result = run_sweep(
+        grid,
+        args.out,
+        backend=args.backend,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        ray_temp_dir=args.ray_temp_dir,
+        cpus_per_cell=args.cpus_per_cell,
+        gpus_per_cell=args.gpus_per_cell,
+    )
     return 1 if result.failed else 0
 
 
@@ -324,14 +398,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     data = sub.add_parser("data", help="generate, import and inspect offline datasets")
     dsub = data.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
-    p = dsub.add_parser("generate", help="generate an offline dataset (HDF5): a noisy scripted expert, or SAC's replay buffer (LiRE's recipe)")
+    p = dsub.add_parser(
+        "generate",
+        help="generate an offline dataset (HDF5): a noisy scripted expert, or SAC's replay buffer (LiRE's recipe)",
+    )
     p.add_argument("task", help=f"one of: {', '.join(task_names())}")
     p.add_argument("--source", choices=["scripted", "sac"], default="scripted", help="data source (default: scripted)")
-    p.add_argument("--quality", type=float, default=None, help="LiRE-style quality q (default: the paper's for the task)")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="scripted: draw N episodes with the same mix instead of the full size")
-    p.add_argument("--steps", type=int, default=None,
-                   help="sac: env steps per SAC seed instead of quality x 100,000 (e.g. 20000 for a small run)")
+    p.add_argument(
+        "--quality", type=float, default=None, help="LiRE-style quality q (default: the paper's for the task)"
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="scripted: draw N episodes with the same mix instead of the full size",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="sac: env steps per SAC seed instead of quality x 100,000 (e.g. 20000 for a small run)",
+    )
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="sac: device of the SAC updates")
     p.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
     p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
@@ -342,7 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = dsub.add_parser("import-lire", help="convert LiRE's pickled SAC replay buffers into the project format")
     p.add_argument("directory", help="folder holding saved_replay_buffer_1000000_seed{0,1,2}.pkl")
     p.add_argument("--task", required=True, help="task the buffers belong to")
-    p.add_argument("--quality", type=float, default=None, help="keep quality x 100,000 steps per seed (default: paper's)")
+    p.add_argument(
+        "--quality", type=float, default=None, help="keep quality x 100,000 steps per seed (default: paper's)"
+    )
     p.add_argument("--out", required=True, help="output .h5 file")
     p.add_argument("--json", action="store_true", help="print the dataset summary as one JSON object")
     p.set_defaults(func=cmd_data_import_lire)
@@ -363,7 +452,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_data_render)
 
     p = sub.add_parser(
-        "train", add_help=False,
+        "train",
+        add_help=False,
         help="run Algorithm 1 (label rounds, reward model, policy, evaluation) into a run directory",
     )
     p.add_argument("train_args", nargs=argparse.REMAINDER, help="see clarify train --help")
@@ -426,12 +516,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-rates", help="comma-separated teacher skip rates epsilon")
     p.add_argument("--feedback", help="comma-separated budgets N_total (default: the paper's per task)")
     p.add_argument("--profile", help="profile(s) of every run, comma-separated (default: paper)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.NAME=V1[,V2...]",
-                   help="a setting for every run, or an axis with several values (repeatable)")
-    p.add_argument("--preset", choices=["table1", "table2", "table3", "ablations"],
-                   help="the paper's grid for that table; the options above replace its axes")
-    p.add_argument("--source", choices=["auto", "scripted", "sac"], help="dataset source (auto: scripted for "
-                   "Metaworld, sac for DMControl)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.NAME=V1[,V2...]",
+        help="a setting for every run, or an axis with several values (repeatable)",
+    )
+    p.add_argument(
+        "--preset",
+        choices=["table1", "table2", "table3", "ablations"],
+        help="the paper's grid for that table; the options above replace its axes",
+    )
+    p.add_argument(
+        "--source",
+        choices=["auto", "scripted", "sac"],
+        help="dataset source (auto: scripted for Metaworld, sac for DMControl)",
+    )
     p.add_argument("--quality", type=float, help="dataset quality (default: the paper's per task)")
     p.add_argument("--episodes", type=int, help="episodes per scripted dataset (default: the quality's full size)")
     p.add_argument("--steps", type=int, help="transitions per SAC run for SAC datasets (default: quality x 100,000)")
@@ -441,8 +542,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", help="join this Ray cluster (default: start a local one)")
     p.add_argument("--ray-temp-dir", help="temp dir of a local Ray instance")
     p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs a Ray cell asks for (default: 1)")
-    p.add_argument("--gpus-per-cell", type=float, default=1.0,
-                   help="GPUs a Ray cell on cuda asks for; a fraction shares a GPU (default: 1)")
+    p.add_argument(
+        "--gpus-per-cell",
+        type=float,
+        default=1.0,
+        help="GPUs a Ray cell on cuda asks for; a fraction shares a GPU (default: 1)",
+    )
     p.add_argument("--dry-run", action="store_true", help="list the cells and exit; nothing is written")
     p.add_argument("--out", required=True, help="sweep directory (re-run the same command to resume)")
     p.set_defaults(func=cmd_sweep)

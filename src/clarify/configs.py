@@ -57,12 +57,17 @@ class TeacherConfig:
     with skip_rule gap, equal_threshold <= skip_rate never gives an equal answer (those are skipped first)."""
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.skip_rate) and self.skip_rate >= 0, f"teacher.skip_rate must be a finite number >= 0, got {self.skip_rate}")
+        _require(
+            math.isfinite(self.skip_rate) and self.skip_rate >= 0,
+            f"teacher.skip_rate must be a finite number >= 0, got {self.skip_rate}",
+        )
         _require(
             self.rationality is None or (math.isfinite(self.rationality) and self.rationality > 0),
             f"teacher.rationality must be > 0, got {self.rationality}",
         )
-        _require(0.0 < self.myopic_discount <= 1.0, f"teacher.myopic_discount must be in (0, 1], got {self.myopic_discount}")
+        _require(
+            0.0 < self.myopic_discount <= 1.0, f"teacher.myopic_discount must be in (0, 1], got {self.myopic_discount}"
+        )
         _require(0.0 <= self.mistake_prob <= 1.0, f"teacher.mistake_prob must be in [0, 1], got {self.mistake_prob}")
         _require(
             math.isfinite(self.equal_threshold) and self.equal_threshold >= 0,
@@ -101,14 +106,24 @@ class RewardConfig:
     """Transitions per forward pass when relabelling the dataset."""
 
     def __post_init__(self) -> None:
-        _positive("reward", members=self.members, hidden_dim=self.hidden_dim, hidden_layers=self.hidden_layers,
-                  batch_size=self.batch_size, relabel_batch=self.relabel_batch)
+        _positive(
+            "reward",
+            members=self.members,
+            hidden_dim=self.hidden_dim,
+            hidden_layers=self.hidden_layers,
+            batch_size=self.batch_size,
+            relabel_batch=self.relabel_batch,
+        )
         _require(self.epochs >= 0, f"reward.epochs must be >= 0, got {self.epochs}")
         _require(self.steps >= 0, f"reward.steps must be >= 0, got {self.steps}")
-        _require(self.schedule in ("steps", "epochs", "early_stop"),
-                 f"reward.schedule must be steps, epochs or early_stop, got {self.schedule!r}")
-        _require(0.0 < self.early_stop_accuracy <= 1.0,
-                 f"reward.early_stop_accuracy must be in (0, 1], got {self.early_stop_accuracy}")
+        _require(
+            self.schedule in ("steps", "epochs", "early_stop"),
+            f"reward.schedule must be steps, epochs or early_stop, got {self.schedule!r}",
+        )
+        _require(
+            0.0 < self.early_stop_accuracy <= 1.0,
+            f"reward.early_stop_accuracy must be in (0, 1], got {self.early_stop_accuracy}",
+        )
         _require(self.loss in ("bt", "linear_bt"), f"reward.loss must be bt or linear_bt, got {self.loss!r}")
         _require(math.isfinite(self.lr) and self.lr > 0, f"reward.lr must be > 0, got {self.lr}")
 
@@ -167,7 +182,7 @@ class EncoderConfig:
     bf16: Literal["off", "on", "auto"] = "off"
     """CPU bf16 autocast for matmuls: off, on, or auto (on CPUs with AMX-BF16 or AVX512-BF16); ignored on CUDA."""
     norm_form: NormForm = "sphere"
-    """||z|| near 1 (Sec. 4.3): sphere (z/||z||, docs/fidelity.md), squared (mean (||z||-1)^2), max (paper's literal)."""
+    """||z|| near 1 (Sec. 4.3): sphere (z/||z||; docs/fidelity.md), squared ((||z||-1)^2), max (paper's literal)."""
     tokens: Literal["state_action", "states"] = "state_action"
     """Encoder tokens: (s, a) pairs, or states only (HIM's BDT; z then cannot copy the actions it must decode)."""
     lr_warmup_steps: int = 0
@@ -178,20 +193,37 @@ class EncoderConfig:
         return self.ffn_multiplier * self.hidden_dim
 
     def __post_init__(self) -> None:
-        _positive("encoder", embedding_dim=self.embedding_dim, hidden_dim=self.hidden_dim, n_layers=self.n_layers,
-                  n_heads=self.n_heads, ffn_multiplier=self.ffn_multiplier, segment_length=self.segment_length,
-                  max_timestep=self.max_timestep, batch_size=self.batch_size, recon_batch_size=self.recon_batch_size)
-        _require(self.hidden_dim % self.n_heads == 0,
-                 f"encoder.hidden_dim {self.hidden_dim} is not divisible by encoder.n_heads {self.n_heads}")
+        _positive(
+            "encoder",
+            embedding_dim=self.embedding_dim,
+            hidden_dim=self.hidden_dim,
+            n_layers=self.n_layers,
+            n_heads=self.n_heads,
+            ffn_multiplier=self.ffn_multiplier,
+            segment_length=self.segment_length,
+            max_timestep=self.max_timestep,
+            batch_size=self.batch_size,
+            recon_batch_size=self.recon_batch_size,
+        )
+        _require(
+            self.hidden_dim % self.n_heads == 0,
+            f"encoder.hidden_dim {self.hidden_dim} is not divisible by encoder.n_heads {self.n_heads}",
+        )
         _require(0.0 <= self.dropout < 1.0, f"encoder.dropout must be in [0, 1), got {self.dropout}")
         _require(self.lr > 0 and self.grad_clip > 0, "encoder.lr and encoder.grad_clip must be > 0")
         _require(self.n_init_steps >= 0 and self.n_emb_steps >= 0, "encoder.n_init_steps and n_emb_steps must be >= 0")
-        _require(self.activation in ("relu", "gelu"), f"encoder.activation must be relu or gelu, got {self.activation!r}")
+        _require(
+            self.activation in ("relu", "gelu"), f"encoder.activation must be relu or gelu, got {self.activation!r}"
+        )
         _require(self.bf16 in ("off", "on", "auto"), f"encoder.bf16 must be off, on or auto, got {self.bf16!r}")
-        _require(self.norm_form in typing.get_args(NormForm),
-                 f"encoder.norm_form must be one of {', '.join(typing.get_args(NormForm))}, got {self.norm_form!r}")
-        _require(self.tokens in ("state_action", "states"),
-                 f"encoder.tokens must be state_action or states, got {self.tokens!r}")
+        _require(
+            self.norm_form in typing.get_args(NormForm),
+            f"encoder.norm_form must be one of {', '.join(typing.get_args(NormForm))}, got {self.norm_form!r}",
+        )
+        _require(
+            self.tokens in ("state_action", "states"),
+            f"encoder.tokens must be state_action or states, got {self.tokens!r}",
+        )
         _require(self.lr_warmup_steps >= 0, f"encoder.lr_warmup_steps must be >= 0, got {self.lr_warmup_steps}")
 
 
@@ -215,13 +247,19 @@ class SelectionConfig:
 
     def __post_init__(self) -> None:
         _positive("selection", candidates_per_query=self.candidates_per_query, n_bins=self.n_bins)
-        _require(self.after_accept in ("disagreement", "random"),
-                 f"selection.after_accept must be disagreement or random, got {self.after_accept!r}")
-        _require(self.density_range in ("robust", "max"),
-                 f"selection.density_range must be robust or max, got {self.density_range!r}")
-        _require(self.selector in typing.get_args(SelectorName),
-                 f"selection.selector must be one of {', '.join(s for s in typing.get_args(SelectorName) if s)}, "
-                 f"got {self.selector!r}")
+        _require(
+            self.after_accept in ("disagreement", "random"),
+            f"selection.after_accept must be disagreement or random, got {self.after_accept!r}",
+        )
+        _require(
+            self.density_range in ("robust", "max"),
+            f"selection.density_range must be robust or max, got {self.density_range!r}",
+        )
+        _require(
+            self.selector in typing.get_args(SelectorName),
+            f"selection.selector must be one of {', '.join(s for s in typing.get_args(SelectorName) if s)}, "
+            f"got {self.selector!r}",
+        )
 
 
 @dataclass
@@ -267,22 +305,38 @@ class IQLConfig:
     log_every: int = 1_000
     """Record the three losses every this many updates."""
     compile: Literal["auto", "always", "never"] = "auto"
-    """torch.compile the fast path's elementwise loss computation; auto compiles for runs of >= 10,000 updates."""
+    """torch.compile the fast path's loss gradients (torch.func); auto compiles for runs of >= 10,000 updates."""
     matmul_precision: Literal["auto", "float32", "bfloat16"] = "float32"
     """Hidden-layer matmul precision: float32 (paper), or auto = bf16 only on a CPU with native bf16 dot products."""
 
     def __post_init__(self) -> None:
-        _positive("iql", hidden_dim=self.hidden_dim, n_hidden=self.n_hidden, batch_size=self.batch_size,
-                  eval_every=self.eval_every, eval_episodes=self.eval_episodes, log_every=self.log_every)
+        _positive(
+            "iql",
+            hidden_dim=self.hidden_dim,
+            n_hidden=self.n_hidden,
+            batch_size=self.batch_size,
+            eval_every=self.eval_every,
+            eval_episodes=self.eval_episodes,
+            log_every=self.log_every,
+        )
         _require(self.num_updates >= 0, f"iql.num_updates must be >= 0, got {self.num_updates}")
         _require(0.0 < self.expectile < 1.0, f"iql.expectile must lie in (0, 1), got {self.expectile}")
         _require(0.0 <= self.discount <= 1.0, f"iql.discount must lie in [0, 1], got {self.discount}")
-        _require(0.0 < self.target_update_rate <= 1.0, f"iql.target_update_rate must lie in (0, 1], got {self.target_update_rate}")
+        _require(
+            0.0 < self.target_update_rate <= 1.0,
+            f"iql.target_update_rate must lie in (0, 1], got {self.target_update_rate}",
+        )
         _require(min(self.actor_lr, self.critic_lr, self.value_lr) > 0, "iql learning rates must be > 0")
-        for name, choices in (("actor", ("gaussian", "deterministic")), ("compile", ("auto", "always", "never")),
-                              ("matmul_precision", ("auto", "float32", "bfloat16")),
-                              ("actor_lr_schedule", ("cosine", "constant"))):
-            _require(getattr(self, name) in choices, f"iql.{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
+        for name, choices in (
+            ("actor", ("gaussian", "deterministic")),
+            ("compile", ("auto", "always", "never")),
+            ("matmul_precision", ("auto", "float32", "bfloat16")),
+            ("actor_lr_schedule", ("cosine", "constant")),
+        ):
+            _require(
+                getattr(self, name) in choices,
+                f"iql.{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}",
+            )
 
 
 @dataclass
@@ -492,8 +546,13 @@ class RunConfig:
     def __post_init__(self) -> None:
         _require(0 <= self.seed < SEED_LIMIT, f"seed must be in [0, 2**32), got {self.seed}")
         _require(self.feedback >= 0, f"feedback must be >= 0 (0 = the paper's budget), got {self.feedback}")
-        _positive("run", query_batch=self.query_batch, segment_length=self.segment_length,
-                  heldout_pairs=self.heldout_pairs, heldout_segments=self.heldout_segments)
+        _positive(
+            "run",
+            query_batch=self.query_batch,
+            segment_length=self.segment_length,
+            heldout_pairs=self.heldout_pairs,
+            heldout_segments=self.heldout_segments,
+        )
         _require(self.device in ("cpu", "cuda"), f"device must be cpu or cuda, got {self.device!r}")
 
 
@@ -508,14 +567,29 @@ PROFILES: dict[str, dict[str, Any]] = {
         "feedback": 500,
         "reward": {"epochs": 20, "hidden_dim": 128},
         "encoder": {
-            "hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 64, "recon_batch_size": 64,
-            "n_init_steps": 400, "n_emb_steps": 40, "bf16": "auto",
+            "hidden_dim": 64,
+            "n_layers": 2,
+            "n_heads": 2,
+            "batch_size": 64,
+            "recon_batch_size": 64,
+            "n_init_steps": 400,
+            "n_emb_steps": 40,
+            "bf16": "auto",
         },
         "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10, "matmul_precision": "auto"},
         # PT: ~960 steps a run, 1.5-3 CPU-minutes; OPPO: ~4 CPU-minutes (benchmarks/baselines_throughput.py).
         "pt": {"embed_dim": 64, "attention_dim": 64, "n_heads": 2, "batch_size": 64, "epochs": 20, "bf16": "auto"},
-        "oppo": {"hidden_dim": 64, "n_layers": 2, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
-                 "num_updates": 1000, "eval_every": 250, "warmup_steps": 100, "bf16": "auto"},
+        "oppo": {
+            "hidden_dim": 64,
+            "n_layers": 2,
+            "n_heads": 2,
+            "batch_size": 32,
+            "recon_batch_size": 32,
+            "num_updates": 1000,
+            "eval_every": 250,
+            "warmup_steps": 100,
+            "bf16": "auto",
+        },
     },
     # Seconds, for tests.
     "smoke": {
@@ -524,13 +598,26 @@ PROFILES: dict[str, dict[str, Any]] = {
         "heldout_segments": 200,
         "reward": {"epochs": 2, "hidden_dim": 32},
         "encoder": {
-            "hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
-            "n_init_steps": 10, "n_emb_steps": 5,
+            "hidden_dim": 32,
+            "n_layers": 1,
+            "n_heads": 2,
+            "batch_size": 32,
+            "recon_batch_size": 32,
+            "n_init_steps": 10,
+            "n_emb_steps": 5,
         },
         "iql": {"num_updates": 200, "eval_every": 100, "eval_episodes": 2, "hidden_dim": 32, "log_every": 50},
         "pt": {"embed_dim": 32, "attention_dim": 32, "n_heads": 2, "batch_size": 32, "epochs": 2},
-        "oppo": {"hidden_dim": 32, "n_layers": 1, "n_heads": 2, "batch_size": 32, "recon_batch_size": 32,
-                 "num_updates": 50, "eval_every": 25, "warmup_steps": 10},
+        "oppo": {
+            "hidden_dim": 32,
+            "n_layers": 1,
+            "n_heads": 2,
+            "batch_size": 32,
+            "recon_batch_size": 32,
+            "num_updates": 50,
+            "eval_every": 25,
+            "warmup_steps": 10,
+        },
     },
 }
 ProfileName = Literal["paper", "fast", "smoke"]

@@ -58,7 +58,8 @@ def run_status(root: Path) -> str:
         return "starting"
     last = records[-1]
     if last.get("event") == "round":
-        return f"labels {last.get('labels_total')} (round {last.get('round', 0) + 1}), clear {last.get('clarity_ratio', 0):.2f}"
+        labels, round_number = last.get("labels_total"), last.get("round", 0) + 1
+        return f"labels {labels} (round {round_number}), clear {last.get('clarity_ratio', 0):.2f}"
     if last.get("event") == "eval":
         return f"policy update {last.get('step')}, score {last.get('score', 0):.1f}"
     return str(last.get("event"))
@@ -111,13 +112,19 @@ def run_demo(
     datasets = {task: ensure_dataset(out, task) for task in tasks}
     jobs = [(t, m, s) for t in tasks for s in range(seeds) for m in methods]
     roots = {f"{t}/{m}-seed{s}": out / t / f"{m}-seed{s}" for t, m, s in jobs}
-    print(f"training {len(jobs)} runs ({', '.join(tasks)} x {', '.join(methods)}; {seeds} seed(s); "
-          f"profile {profile}) on {workers} worker processes ...")
+    print(
+        f"training {len(jobs)} runs ({', '.join(tasks)} x {', '.join(methods)}; {seeds} seed(s); "
+        f"profile {profile}) on {workers} worker processes ..."
+    )
     summaries: list[dict] = []
     board = StatusBoard(roots)
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         futures = {
-            pool.submit(_run_one, t, m, s, str(datasets[t]), str(roots[f"{t}/{m}-seed{s}"]), profile, skip_rate): (t, m, s)
+            pool.submit(_run_one, t, m, s, str(datasets[t]), str(roots[f"{t}/{m}-seed{s}"]), profile, skip_rate): (
+                t,
+                m,
+                s,
+            )
             for t, m, s in jobs
         }
         pending = set(futures)
@@ -131,8 +138,11 @@ def run_demo(
     print()
     print(format_table(summaries))
     for task in tasks:
-        figure = plot_comparison([s for s in summaries if s["task"] == task], out / f"demo-{task}.png",
-                                 title=f"{task}, skip rate {skip_rate}")
+        figure = plot_comparison(
+            [s for s in summaries if s["task"] == task],
+            out / f"demo-{task}.png",
+            title=f"{task}, skip rate {skip_rate}",
+        )
         print(f"comparison figure: {figure}")
     print(f"\nrun directories: {out}/<task>/<method>-seed<k>/ (figures/ inside each)")
     print(f"total wall time: {time.time() - start:.0f} s")

@@ -82,8 +82,9 @@ def pairwise(default_selector: str) -> FeedbackFactory:
 
     def build(x: Ingredients) -> FeedbackProtocol:
         selection = x.config.selection
-        return PairwiseSelection(make_selector(selection.selector or default_selector, selection),
-                                 UniformSelector(selection))
+        return PairwiseSelection(
+            make_selector(selection.selector or default_selector, selection), UniformSelector(selection)
+        )
 
     return build
 
@@ -118,18 +119,55 @@ class Method:
 METHODS: dict[str, Method] = {
     m.name: m
     for m in [
-        Method("mr", "MLP reward ensemble, uniformly drawn queries (Markovian reward)",
-               mlp_ensemble, pairwise("uniform"), iql, reference="Lee et al., 2021 (B-Pref)"),
-        Method("pt", "Preference Transformer reward (causal transformer, preference attention), uniform queries",
-               preference_transformer, pairwise("uniform"), iql, reference="Kim et al., ICLR 2023"),
-        Method("oprl", "MLP reward ensemble, queries of maximal ensemble disagreement",
-               mlp_ensemble, pairwise("disagreement"), iql, reference="Shin et al., 2023"),
-        Method("lire", "listwise feedback: ranked lists by binary insertion (Q = 100), linear Bradley-Terry reward",
-               linear_bt_ensemble, listwise, iql, reference="Choi et al., ICML 2024"),
-        Method("oppo", "no reward model: hindsight embedding with a triplet preference loss, z*-conditioned policy",
-               None, pairwise("uniform"), oppo, reference="Kang et al., ICML 2023"),
-        Method("clarify", "contrastive embedding + rejection sampling on embedding distance, then disagreement",
-               mlp_ensemble, pairwise("rejection"), iql, uses_encoder=True, reference="Mu et al., ICML 2025"),
+        Method(
+            "mr",
+            "MLP reward ensemble, uniformly drawn queries (Markovian reward)",
+            mlp_ensemble,
+            pairwise("uniform"),
+            iql,
+            reference="Lee et al., 2021 (B-Pref)",
+        ),
+        Method(
+            "pt",
+            "Preference Transformer reward (causal transformer, preference attention), uniform queries",
+            preference_transformer,
+            pairwise("uniform"),
+            iql,
+            reference="Kim et al., ICLR 2023",
+        ),
+        Method(
+            "oprl",
+            "MLP reward ensemble, queries of maximal ensemble disagreement",
+            mlp_ensemble,
+            pairwise("disagreement"),
+            iql,
+            reference="Shin et al., 2023",
+        ),
+        Method(
+            "lire",
+            "listwise feedback: ranked lists by binary insertion (Q = 100), linear Bradley-Terry reward",
+            linear_bt_ensemble,
+            listwise,
+            iql,
+            reference="Choi et al., ICML 2024",
+        ),
+        Method(
+            "oppo",
+            "no reward model: hindsight embedding with a triplet preference loss, z*-conditioned policy",
+            None,
+            pairwise("uniform"),
+            oppo,
+            reference="Kang et al., ICML 2023",
+        ),
+        Method(
+            "clarify",
+            "contrastive embedding + rejection sampling on embedding distance, then disagreement",
+            mlp_ensemble,
+            pairwise("rejection"),
+            iql,
+            uses_encoder=True,
+            reference="Mu et al., ICML 2025",
+        ),
         Method("iql-gt", "IQL on the true reward (upper bound)", ground_truth, None, iql),
     ]
 }
@@ -161,18 +199,28 @@ def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
         raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} queries")
     feedback = method.feedback(ingredients) if method.feedback else None
     if config.selection.selector and not isinstance(feedback, PairwiseSelection):
-        raise ClarifyError(f"method {method.name!r} does not pick pairs with a selector; "
-                           "--selection.selector does not apply")
+        raise ClarifyError(
+            f"method {method.name!r} does not pick pairs with a selector; --selection.selector does not apply"
+        )
     reward = method.reward_model(ingredients) if method.reward_model else None
     if isinstance(feedback, PairwiseSelection):
         selector = feedback.selector
         if selector.needs_embedding and not method.uses_encoder:
-            raise ClarifyError(f"selector {selector.name!r} reads embeddings, but method {method.name!r} trains no encoder")
+            raise ClarifyError(
+                f"selector {selector.name!r} reads embeddings, but method {method.name!r} trains no encoder"
+            )
         if selector.needs_disagreement and getattr(reward, "ensemble_size", 1) < 2:
-            raise ClarifyError(f"selector {selector.name!r} ranks by ensemble disagreement, but method {method.name!r} "
-                               "has no reward ensemble of 2 or more members")
+            raise ClarifyError(
+                f"selector {selector.name!r} ranks by ensemble disagreement, but method {method.name!r} "
+                "has no reward ensemble of 2 or more members"
+            )
     encoder = None
     if method.uses_encoder:
-        encoder = EncoderTrainer(ingredients.view, ingredients.segments, config.encoder, device=config.device,
-                                 seed=ingredients.seeds.int("encoder"))
+        encoder = EncoderTrainer(
+            ingredients.view,
+            ingredients.segments,
+            config.encoder,
+            device=config.device,
+            seed=ingredients.seeds.int("encoder"),
+        )
     return Parts(method, reward, encoder, feedback, method.policy(ingredients))

@@ -100,8 +100,10 @@ class Run:
         self.dataset_path = Path(dataset_path)
         self.dataset = load_dataset(self.dataset_path)
         if self.dataset.task != self.spec.name:
-            raise ClarifyError(f"{self.dataset_path}: dataset is for task {self.dataset.task!r}, "
-                               f"but the run asks for {self.spec.name!r}")
+            raise ClarifyError(
+                f"{self.dataset_path}: dataset is for task {self.dataset.task!r}, "
+                f"but the run asks for {self.spec.name!r}"
+            )
         self.dir = RunDir(out_dir)
         self.budget = config.feedback or self.spec.paper_feedback
         self.seeds = Seeds(config.seed)
@@ -155,11 +157,14 @@ class Run:
     def _save_models(self) -> None:
         """The models after the last closed round (larger; once per round)."""
         parts = self.parts
-        self.dir.save_checkpoint(MODELS_CHECKPOINT, {
-            "closed_rounds": self.closed_rounds,
-            "reward": parts.reward.state_dict() if parts.reward else None,
-            "encoder": parts.encoder.state_dict() if parts.encoder else None,
-        })
+        self.dir.save_checkpoint(
+            MODELS_CHECKPOINT,
+            {
+                "closed_rounds": self.closed_rounds,
+                "reward": parts.reward.state_dict() if parts.reward else None,
+                "encoder": parts.encoder.state_dict() if parts.encoder else None,
+            },
+        )
 
     def _restore(self) -> None:
         """Continue from the checkpoints: the models of the last closed round, then the loop's progress."""
@@ -183,8 +188,13 @@ class Run:
             lambda r: r.get("event") == "round" and r.get("round", -1) >= self.closed_rounds
         )
         if len(self.buffer):
-            self.dir.log("resume", closed_rounds=self.closed_rounds, labels=len(self.buffer),
-                         pending=0 if self._pending is None else len(self._pending), dropped_records=dropped)
+            self.dir.log(
+                "resume",
+                closed_rounds=self.closed_rounds,
+                labels=len(self.buffer),
+                pending=0 if self._pending is None else len(self._pending),
+                dropped_records=dropped,
+            )
         target = self._round_target()
         if target > 0 and self.closed_rounds <= self.round_index and self._answered_in_round() == target:
             self._close_round()  # killed after the round's last answer, before its models were saved
@@ -289,8 +299,9 @@ class Run:
         if self._heldout_cache is None:
             cfg = self.config
             rng = self.seeds.rng("heldout")
-            pairs, segments = heldout_queries(self.segments, self.scripted_teacher, rng, cfg.heldout_pairs,
-                                              cfg.heldout_segments)
+            pairs, segments = heldout_queries(
+                self.segments, self.scripted_teacher, rng, cfg.heldout_pairs, cfg.heldout_segments
+            )
             # Uniform pairs, clear or not, for the embedding diagnostics (drawn after the others).
             self._heldout_cache = (pairs, segments, sample_queries(self.segments, rng, cfg.heldout_pairs))
         return self._heldout_cache[:2]
@@ -301,9 +312,15 @@ class Run:
         assert self._heldout_cache is not None
         uniform = self._heldout_cache[2]
         returns = self.scripted_teacher.segment_returns(uniform.ravel()).reshape(-1, 2)
-        return round_diagnostics(embed, uniform, np.abs(returns[:, 0] - returns[:, 1]),
-                                 self.scripted_teacher.skip_threshold, self.buffer.queries, self.buffer.label,
-                                 self.config.selection)
+        return round_diagnostics(
+            embed,
+            uniform,
+            np.abs(returns[:, 0] - returns[:, 1]),
+            self.scripted_teacher.skip_threshold,
+            self.buffer.queries,
+            self.buffer.label,
+            self.config.selection,
+        )
 
     def learn_reward(self) -> dict:
         """Label rounds with this run's teacher until the budget is spent; returns the held-out reward metrics."""
@@ -314,8 +331,9 @@ class Run:
         from tqdm.auto import tqdm
 
         n_rounds = -(-self.budget // self.config.query_batch)
-        self._bar = tqdm(total=n_rounds, initial=self.closed_rounds, desc=f"{self.config.method} rounds",
-                         disable=not self.progress)
+        self._bar = tqdm(
+            total=n_rounds, initial=self.closed_rounds, desc=f"{self.config.method} rounds", disable=not self.progress
+        )
         try:
             while (queries := self.pending()) is not None:
                 self.answer(self.teacher.label(queries))
@@ -348,11 +366,17 @@ class Run:
 
         # Every evaluation plays the same seeded episodes; a Metaworld episode may stop at its
         # first success (the success rate is unchanged).
-        with PolicyEvaluator(spec, cfg.iql.eval_episodes, seed=self.seeds.int("evaluation"),
-                             stop_on_success=True) as evaluate:
+        with PolicyEvaluator(
+            spec, cfg.iql.eval_episodes, seed=self.seeds.int("evaluation"), stop_on_success=True
+        ) as evaluate:
             result = parts.policy.learn(
-                rewards, self.buffer.queries, self.buffer.label, evaluate, on_eval,
-                resume=resume, on_checkpoint=on_checkpoint,
+                rewards,
+                self.buffer.queries,
+                self.buffer.label,
+                evaluate,
+                on_eval,
+                resume=resume,
+                on_checkpoint=on_checkpoint,
                 progress=self.progress,
             )
         save_torch(self.dir.checkpoints / "policy.pt", result.policy.state_dict())

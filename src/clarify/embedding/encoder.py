@@ -37,6 +37,7 @@ from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-expo
     TransformerBlock,
     dropout,
     dropout_multiplier,
+    init_gpt_weights,
 )
 
 
@@ -141,7 +142,7 @@ class EncoderDecoder(nn.Module):
         if generator is None:
             generator = torch.Generator(device=device).manual_seed(0)
         for module in self.modules():
-            _init_weights(module, generator)
+            init_gpt_weights(module, generator)
 
     def encode(self, states, actions, timesteps, generator=None) -> torch.Tensor:
         return self.encoder(states, actions, timesteps, generator)
@@ -149,14 +150,3 @@ class EncoderDecoder(nn.Module):
     def decode(self, z, states, timesteps, generator=None) -> torch.Tensor:
         return self.decoder(z, states, timesteps, generator)
 
-
-@torch.no_grad()
-def _init_weights(module: nn.Module, generator: torch.Generator) -> None:
-    """GPT-2/BERT initialisation: N(0, 0.02) weights, zero biases, unit LayerNorms."""
-    if isinstance(module, (nn.Linear, nn.Embedding)):
-        module.weight.normal_(0.0, 0.02, generator=generator)
-        if getattr(module, "bias", None) is not None:
-            module.bias.zero_()
-    elif isinstance(module, nn.LayerNorm):
-        module.weight.fill_(1.0)
-        module.bias.zero_()

@@ -133,7 +133,7 @@ def init_gpt_weights(module: nn.Module, generator: torch.Generator) -> None:
     """
     if isinstance(module, (nn.Linear, nn.Embedding)):
         module.weight.normal_(0.0, 0.02, generator=generator)
-        if getattr(module, "bias", None) is not None:
+        if isinstance(module, nn.Linear) and module.bias is not None:
             module.bias.zero_()
     elif isinstance(module, nn.LayerNorm):
         module.weight.fill_(1.0)

@@ -32,16 +32,10 @@ class IQLLearner:
     ) -> PolicyResult:
         assert rewards is not None, "IQL learns from a relabelled reward"
         view = self.view
-        # TEMPORARY until train_iql's resume API lands (issue 8.4).
-        import inspect
-
-        extra: dict = {}
-        if "resume" in inspect.signature(train_iql).parameters:
-            extra = {"resume": resume, "on_checkpoint": on_checkpoint}
         result = train_iql(
             view.observations, view.actions, rewards, view.next_observations, view.terminals, self.config,
             device=self.device, seed=self.seed, evaluate=lambda act, step: evaluate(act), on_eval=on_eval,
-            progress=progress, **extra,
+            progress=progress, resume=resume, on_checkpoint=on_checkpoint,
         )
         self.matmul_dtype = getattr(result, "matmul_dtype", None)
         return PolicyResult(result.policy, [(int(s), float(v)) for s, v in result.curve])

@@ -12,8 +12,10 @@ import numpy as np
 
 
 class RewardModel(Protocol):
-    ensemble_size: int
-    """Independent members (1 for a single model): disagreement-based selectors need 2 or more."""
+    @property
+    def ensemble_size(self) -> int:
+        """Independent members (1 for a single model): disagreement-based selectors need 2 or more."""
+        ...
 
     def train(self, queries: np.ndarray, labels: np.ndarray) -> dict[str, float]:
         """One round's training on every labelled pair so far.

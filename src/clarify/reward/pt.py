@@ -126,6 +126,8 @@ def preference_cross_entropy(scores0: torch.Tensor, scores1: torch.Tensor, label
 class PTRewardModel:
     """PT as a ``clarify.reward.base.RewardModel``: ``PTRewardModel(view, segments, config, device=, seed=)``."""
 
+    ensemble_size = 1
+
     def __init__(
         self,
         view: TransitionView,

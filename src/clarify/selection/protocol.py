@@ -16,7 +16,9 @@ class PairwiseSelection:
         self.uniform = uniform
         self._metrics: dict = {}
 
-    def propose(self, context: SelectionContext, rng: np.random.Generator, remaining: int, first_round: bool) -> np.ndarray:
+    def propose(
+        self, context: SelectionContext, rng: np.random.Generator, remaining: int, first_round: bool
+    ) -> np.ndarray:
         chooser = self.uniform if first_round else self.selector
         result = chooser.select(context, rng, remaining)
         self._metrics = {"selector": chooser.name, "selection": result.metrics}
