@@ -11,7 +11,7 @@ import numpy as np
 from clarify.configs import TeacherConfig
 from clarify.data import SegmentIndex
 from clarify.data.scripted import generate_scripted
-from clarify.feedback import NO_COP, ScriptedTeacher, sample_queries
+from clarify.feedback import Label, ScriptedTeacher, sample_queries
 from clarify.tasks import TASKS
 
 
@@ -22,7 +22,7 @@ def measure(task: str, quality: float | None, episodes: int, seed: int) -> str:
     index = SegmentIndex.of(dataset, 50)
     rng = np.random.default_rng(seed)
     teacher = ScriptedTeacher(dataset, index, TeacherConfig(skip_rate=0.5), rng)
-    no_cop = (teacher.label(sample_queries(index, rng, 2_000)) == NO_COP).mean()
+    no_cop = (teacher.label(sample_queries(index, rng, 2_000)) == Label.NO_COP).mean()
     returns = dataset.episode_returns()
     return (
         f"| {task} | {dataset.quality:g} | {dataset.n_episodes} | {100 * dataset.episode_success().mean():.1f} "

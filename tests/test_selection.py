@@ -3,7 +3,7 @@ import pytest
 
 from clarify.configs import SelectionConfig
 from clarify.data import SegmentIndex
-from clarify.feedback import NO_COP, SECOND, PreferenceBuffer
+from clarify.feedback import Label, PreferenceBuffer
 from clarify.selection import SelectionContext, make_selector
 from clarify.selection.rejection import estimate_clarity_density
 from conftest import synthetic_dataset
@@ -66,7 +66,7 @@ def _context(labels_by_distance):
 
 
 def test_rejection_selector_prefers_clear_distances_and_reports():
-    context, position = _context(lambda d: np.where(d > 0.3, SECOND, NO_COP))
+    context, position = _context(lambda d: np.where(d > 0.3, Label.SECOND, Label.NO_COP))
     selector = make_selector("rejection", SelectionConfig(candidates_per_query=20, n_bins=10))
     result = selector.select(context, np.random.default_rng(3), 50)
     assert result.queries.shape == (50, 2)
@@ -77,14 +77,14 @@ def test_rejection_selector_prefers_clear_distances_and_reports():
 
 
 def test_rejection_selector_tops_up_when_too_few_are_accepted():
-    context, _ = _context(lambda d: np.where(d > 0.7, SECOND, NO_COP))
+    context, _ = _context(lambda d: np.where(d > 0.7, Label.SECOND, Label.NO_COP))
     selector = make_selector("rejection", SelectionConfig(candidates_per_query=2, n_bins=10))
     result = selector.select(context, np.random.default_rng(3), 50)
     assert len(result.queries) == 50 and result.metrics["topped_up"] > 0
 
 
 def test_density_selector_and_unknown_selector():
-    context, position = _context(lambda d: np.where(d > 0.3, SECOND, NO_COP))
+    context, position = _context(lambda d: np.where(d > 0.3, Label.SECOND, Label.NO_COP))
     result = make_selector("density", SelectionConfig()).select(context, np.random.default_rng(0), 20)
     d = np.abs(position[result.queries[:, 0]] - position[result.queries[:, 1]])
     assert (d > 0.3).all()
@@ -95,7 +95,7 @@ def test_density_selector_and_unknown_selector():
 
 
 def test_disagreement_selector_takes_the_most_uncertain():
-    context, position = _context(lambda d: np.where(d > 0.3, SECOND, NO_COP))
+    context, position = _context(lambda d: np.where(d > 0.3, Label.SECOND, Label.NO_COP))
     result = make_selector("disagreement", SelectionConfig(candidates_per_query=10)).select(
         context, np.random.default_rng(0), 10
     )
@@ -130,7 +130,7 @@ def test_density_estimate_is_stable_under_one_extreme_distance():
 def test_equal_answers_count_as_clear_in_the_density():
     from clarify.feedback.labels import Label
 
-    context, _ = _context(lambda d: np.where(d > 0.3, Label.EQUAL, NO_COP))
+    context, _ = _context(lambda d: np.where(d > 0.3, Label.EQUAL, Label.NO_COP))
     selector = make_selector("rejection", SelectionConfig(candidates_per_query=20, n_bins=10))
     density = selector.select(context, np.random.default_rng(3), 20).metrics["density"]
     assert sum(density["clear_counts"]) == int((context.buffer.label == Label.EQUAL).sum())
@@ -138,7 +138,7 @@ def test_equal_answers_count_as_clear_in_the_density():
 
 
 def test_after_accept_random_keeps_accepted_candidates_not_the_most_uncertain():
-    context, position = _context(lambda d: np.where(d > 0.3, SECOND, NO_COP))
+    context, position = _context(lambda d: np.where(d > 0.3, Label.SECOND, Label.NO_COP))
 
     def chosen_disagreement(after_accept):
         config = SelectionConfig(candidates_per_query=20, n_bins=10, after_accept=after_accept)

@@ -42,7 +42,9 @@ def _imports(path: Path) -> set[str]:
     """Every ``clarify.*`` module a file imports, lazily inside functions included."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("clarify"):
+        if isinstance(node, ast.ImportFrom) and node.module == "clarify":  # from clarify import runs
+            found |= {f"clarify.{alias.name}" for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("clarify"):
             found.add(node.module)
         elif isinstance(node, ast.Import):
             found |= {alias.name for alias in node.names if alias.name.startswith("clarify")}

@@ -2,7 +2,7 @@
 
 from clarify.feedback.buffer import PreferenceBuffer
 from clarify.feedback.labels import Label
-from clarify.feedback.queries import FIRST, NO_COP, SECOND, sample_queries
+from clarify.feedback.queries import sample_queries
 from clarify.feedback.teacher import ScriptedTeacher
 
-__all__ = ["FIRST", "SECOND", "NO_COP", "Label", "PreferenceBuffer", "ScriptedTeacher", "sample_queries"]
+__all__ = ["Label", "PreferenceBuffer", "ScriptedTeacher", "sample_queries"]

@@ -7,13 +7,6 @@ import numpy as np
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 
-FIRST = 0
-"""Label: the first segment (``start0``) is preferred."""
-SECOND = 1
-"""Label: the second segment (``start1``) is preferred."""
-NO_COP = 2
-"""Label: the teacher cannot compare the two segments ("no_cop"); excluded from reward learning."""
-
 
 def sample_queries(index: SegmentIndex, rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` queries with both segments drawn uniformly and independently; never the same segment twice."""

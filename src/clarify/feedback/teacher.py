@@ -18,9 +18,6 @@ from clarify.data.dataset import OfflineDataset
 from clarify.data.segments import SegmentIndex
 from clarify.feedback.labels import Label
 
-EQUAL = Label.EQUAL
-"""Old name of ``Label.EQUAL``, kept importable until its users move to ``Label``."""
-
 
 class Teacher(Protocol):
     """Anything that answers queries: ``label(queries)`` maps an ``(n, 2)`` array of starts to ``(n,)`` int8."""
