@@ -497,6 +497,11 @@ def test_human_columns_compare_the_person_with_the_scripted_teacher(dataset, tmp
     expected = (human[both] == scripted[both]).mean() if both.any() else None
     assert columns["agreement_with_scripted"] == (pytest.approx(expected) if expected is not None else None)
     assert human_columns(tmp_path / "not-a-human-run") is None
+    # clarify report shows the same columns for the human run.
+    from clarify.report import write_report
+
+    human = next(t for t in write_report(tmp_path, out=tmp_path / "report").tables if t.name == "human")
+    assert human.rows[0][3:6] == ["6", f"{5 / 6:.3f}", f"{columns['human_accuracy']:.3f}"]
 
 
 # -- prompts ------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ BELOW = {
     "methods": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy"},
     "pipeline": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods"},
     "report": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline",
-               "sweep"},
+               "sweep", "label_app"},
     "sweep": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
     "label_app": {"tasks", "data", "feedback", "pipeline"},
 }

@@ -791,6 +791,31 @@ def status_table(records: list[RunRecord]) -> Table:
     return Table("status", "Runs", ["State", "Runs"], rows, [], notes)
 
 
+def human_table(records: list[RunRecord]) -> Table | None:
+    """The paper's real-human table: each human-labelled run's clarity and accuracy, beside the scripted teacher's."""
+    from clarify.label_app import human_columns, is_human_run
+
+    rows = []
+    for record in records:
+        if not is_human_run(record.path):
+            continue
+        columns = human_columns(record.path) or {}
+
+        def num(key: str) -> str:
+            value = columns.get(key)
+            return "-" if value is None else f"{value:.3f}"
+
+        rows.append([record.task, record.method, str(record.seed), str(columns.get("human_labels", 0)),
+                     num("human_clarity_ratio"), num("human_accuracy"), num("scripted_clarity_ratio"),
+                     num("agreement_with_scripted")])
+    if not rows:
+        return None
+    header = ["Task", "Method", "Seed", "Human labels", "Human clarity ratio", "Human accuracy",
+              "Scripted clarity ratio (same pairs)", "Agreement with scripted"]
+    return Table("human", "Real human labels (the paper's Table 5 columns)", header, rows,
+                 [dict(zip(header, row)) for row in rows])
+
+
 @dataclass
 class Report:
     tables: list[Table]
@@ -808,6 +833,8 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     out = Path(out) if out is not None else root / "report"
     records, _ = collect_runs(root, skip=(out,))
     tables = [t for build in (table1, table2, table3, table4, table6) if (t := build(records, paper)) is not None]
+    if (human := human_table(records)) is not None:
+        tables.append(human)
     tables.append(status_table(records))
     try:
         (out / "figures").mkdir(parents=True, exist_ok=True)
