@@ -99,7 +99,6 @@ def test_iql_gt_needs_no_labels(dataset_path, tmp_path):
     "args,message",
     [
         (["--method", "best"], "unknown method"),
-        (["--method", "pt"], "not implemented yet"),
         (["--task", "reach"], "unknown task"),
         (["--feedback", "20"], "smaller than one round"),
         (["--dataset", "MISSING"], "no such dataset file"),
