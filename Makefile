@@ -29,8 +29,9 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(VENV)/bin/mypy
 
+# Two pytest workers, one per core (each test process runs one torch thread).
 test: lint browser
-	MUJOCO_GL=egl $(PY) -m pytest -q
+	MUJOCO_GL=egl $(PY) -m pytest -q -n 2
 
 test-fast: $(STAMP)
 	MUJOCO_GL=egl $(PY) -m pytest -q -m "not slow"
