@@ -1,9 +1,7 @@
 """The trajectory encoder, action decoder and EncoderTrainer."""
 
-import importlib.util
 import io
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,15 +151,13 @@ def test_model_init_does_not_touch_global_rng():
 
 
 def test_same_parameters_as_the_conventional_implementation():
-    """The benchmark's conventional model, given our weights, computes the same function."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "encoder_throughput.py"
-    spec = importlib.util.spec_from_file_location("encoder_throughput", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    """The conventional model (nn.MultiheadAttention), given our weights, computes the same function."""
+    from clarify.embedding.reference import ConventionalEncoderDecoder, copy_weights
+
     config = small_config()
     ours = EncoderDecoder(OBS_DIM, ACT_DIM, config, torch.Generator().manual_seed(1)).eval()
-    theirs = bench.ConventionalEncoderDecoder(OBS_DIM, ACT_DIM, config)
-    bench.copy_weights(ours, theirs)
+    theirs = ConventionalEncoderDecoder(OBS_DIM, ACT_DIM, config)
+    copy_weights(ours, theirs)
     theirs.eval()
     assert sum(p.numel() for p in ours.parameters()) == sum(p.numel() for p in theirs.parameters())
     states, actions, timesteps = random_segment(torch.Generator().manual_seed(0), n=3)
