@@ -152,3 +152,38 @@ def test_clarify_method_runs_and_plots(dataset_path, tmp_path, capsys):
     assert main(["plot", str(out)]) == 0
     for name in ("feedback.png", "distance_histograms.png", "policy_curve.png", "embedding_tsne.png"):
         assert (run.figures / name).is_file(), name
+
+
+def test_a_kill_during_policy_learning_resumes_to_the_uninterrupted_curve(dataset_path, tmp_path, monkeypatch):
+    path, _ = dataset_path
+    config = resolve("smoke", {"task": "dial-turn", "method": "mr", "feedback": 50})
+    reference = Run(config, path, tmp_path / "ref", progress=False).execute()
+
+    from clarify.policy.evaluate import PolicyEvaluator
+
+    original = PolicyEvaluator.__call__
+    calls = {"n": 0}
+
+    def killed_at_the_second_evaluation(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(PolicyEvaluator, "__call__", killed_at_the_second_evaluation)
+    with pytest.raises(KeyboardInterrupt):
+        Run(config, path, tmp_path / "cut", progress=False).execute()
+    assert (tmp_path / "cut" / "checkpoints" / "policy_state.pt").is_file()
+    played = []
+
+    def counted(self, *args, **kwargs):
+        played.append(1)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(PolicyEvaluator, "__call__", counted)
+    resumed = Run(config, path, tmp_path / "cut", progress=False).execute()
+    assert len(played) == len(reference["policy"]["curve"]) - 1  # it continued after the first evaluation
+    assert resumed["policy"]["curve"] == reference["policy"]["curve"]
+    assert resumed["labels"] == reference["labels"]
+    evals = [e["step"] for e in RunDir(tmp_path / "cut").read_metrics() if e["event"] == "eval"]
+    assert evals == [step for step, _ in reference["policy"]["curve"]]  # each evaluation logged once
