@@ -26,8 +26,6 @@ selection"). All randomness comes from the trainer's own numpy and torch generat
 from __future__ import annotations
 
 import contextlib
-import copy
-from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -47,6 +45,7 @@ from clarify.errors import ClarifyError
 from clarify.feedback.buffer import PreferenceBuffer
 from clarify.feedback.labels import Label
 from clarify.nets.precision import cpu_bf16_support
+from clarify.nets.snapshot import TrainerSnapshot
 
 LOSS_NAMES = ("loss", "recon", "amb", "quad", "norm", "z_norm")
 """What ``train`` returns (means over its steps); ``z_norm`` is the mean ||z|| of the random dataset segments."""
@@ -58,7 +57,7 @@ def query_identity(start0: np.ndarray, start1: np.ndarray) -> np.ndarray:
     return np.unique(pairs, axis=0, return_inverse=True)[1].reshape(-1)
 
 
-class EncoderTrainer:
+class EncoderTrainer(TrainerSnapshot):
     """Holds the encoder/decoder, AdamW, the state normalisation and the generators."""
 
     def __init__(
@@ -246,32 +245,7 @@ class EncoderTrainer:
             return np.zeros((0, self.config.embedding_dim), np.float32)
         return torch.cat(out).numpy()
 
-    def state_dict(self) -> dict:
-        """Everything needed to resume: weights, optimizer, normalisation, generators, config.
+    snapshot_name = "encoder"
 
-        A snapshot (deep copy): later training does not change it, and loading it into another
-        trainer shares no tensors with this one. Only tensors and plain Python values, so
-        ``torch.load(..., weights_only=True)`` reads it back.
-        """
-        return {
-            "model": copy.deepcopy(self.model.state_dict()),
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
-            "state_mean": torch.from_numpy(self.state_mean.copy()),
-            "state_std": torch.from_numpy(self.state_std.copy()),
-            "config": asdict(self.config),
-            "steps_done": self.steps_done,
-            "np_rng": self.np_rng.bit_generator.state,
-            "dropout_generator": self.dropout_generator.get_state(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        if state["config"] != asdict(self.config):
-            raise ClarifyError("encoder: checkpoint was written with a different EncoderConfig")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        mean, std = np.asarray(state["state_mean"]), np.asarray(state["state_std"])
-        if not (np.allclose(mean, self.state_mean) and np.allclose(std, self.state_std)):
-            raise ClarifyError("encoder: checkpoint's state normalisation does not match this dataset")
-        self.steps_done = int(state["steps_done"])
-        self.np_rng.bit_generator.state = state["np_rng"]
-        self.dropout_generator.set_state(state["dropout_generator"])
+    def _stateful(self) -> dict:
+        return {"model": self.model, "optimizer": self.optimizer}

@@ -43,7 +43,6 @@ from __future__ import annotations
 import contextlib
 import copy
 from collections.abc import Callable
-from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -55,6 +54,7 @@ from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
+from clarify.nets.snapshot import TrainerSnapshot
 from clarify.nets.transformer import TransformerBlock, dropout, init_gpt_weights, use_cpu_bf16
 from clarify.policy.base import Evaluate, PolicyResult
 from clarify.tasks import get_task
@@ -278,7 +278,7 @@ class OPPOPolicy:
 # The learner
 
 
-class OPPOLearner:
+class OPPOLearner(TrainerSnapshot):
     """OPPO as a ``clarify.policy.base.PolicyLearner``: ``OPPOLearner(view, segments, config, device=, seed=)``.
 
     ``segments`` is the run's SegmentIndex (the labelled queries' starts); reconstruction segments
@@ -491,36 +491,16 @@ class OPPOLearner:
 
     # -- checkpoints ---------------------------------------------------------------------------
 
+    snapshot_name = "oppo"
+
+    def _stateful(self) -> dict:
+        return {"encoder": self.encoder, "policy": self.policy, "encoder_optimizer": self.encoder_optimizer,
+                "policy_optimizer": self.policy_optimizer, "z_star_optimizer": self.z_star_optimizer}
+
     def state_dict(self) -> dict:
-        """A snapshot for resuming (tensors and plain values only: ``torch.load(weights_only=True)`` reads it)."""
-        return {
-            "encoder": copy.deepcopy(self.encoder.state_dict()),
-            "policy": copy.deepcopy(self.policy.state_dict()),
-            "z_star": self.z_star.detach().clone(),
-            "encoder_optimizer": copy.deepcopy(self.encoder_optimizer.state_dict()),
-            "policy_optimizer": copy.deepcopy(self.policy_optimizer.state_dict()),
-            "z_star_optimizer": copy.deepcopy(self.z_star_optimizer.state_dict()),
-            "state_mean": torch.from_numpy(self.state_mean.copy()),
-            "state_std": torch.from_numpy(self.state_std.copy()),
-            "config": asdict(self.config),
-            "steps_done": self.steps_done,
-            "np_rng": self.np_rng.bit_generator.state,
-            "dropout_generator": self.dropout_generator.get_state(),
-        }
+        return {**super().state_dict(), "z_star": self.z_star.detach().clone()}
 
     def load_state_dict(self, state: dict) -> None:
-        if state["config"] != asdict(self.config):
-            raise ClarifyError("oppo: checkpoint was written with a different OPPOConfig")
-        mean, std = np.asarray(state["state_mean"]), np.asarray(state["state_std"])
-        if not (np.allclose(mean, self.state_mean) and np.allclose(std, self.state_std)):
-            raise ClarifyError("oppo: checkpoint's state normalisation does not match this dataset")
-        self.encoder.load_state_dict(state["encoder"])
-        self.policy.load_state_dict(state["policy"])
+        super().load_state_dict(state)
         with torch.no_grad():
             self.z_star.copy_(state["z_star"])
-        self.encoder_optimizer.load_state_dict(state["encoder_optimizer"])
-        self.policy_optimizer.load_state_dict(state["policy_optimizer"])
-        self.z_star_optimizer.load_state_dict(state["z_star_optimizer"])
-        self.steps_done = int(state["steps_done"])
-        self.np_rng.bit_generator.state = state["np_rng"]
-        self.dropout_generator.set_state(state["dropout_generator"])

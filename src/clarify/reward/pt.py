@@ -38,8 +38,6 @@ never sees. The transformer therefore needs no padding mask.
 from __future__ import annotations
 
 import contextlib
-import copy
-from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -51,6 +49,7 @@ from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
+from clarify.nets.snapshot import TrainerSnapshot
 from clarify.nets.transformer import (
     TransformerBlock,
     dropout,
@@ -123,7 +122,7 @@ def preference_cross_entropy(scores0: torch.Tensor, scores1: torch.Tensor, label
     return -((1 - target_second) * log_p[..., 0] + target_second * log_p[..., 1]).mean()
 
 
-class PTRewardModel:
+class PTRewardModel(TrainerSnapshot):
     """PT as a ``clarify.reward.base.RewardModel``: ``PTRewardModel(view, segments, config, device=, seed=)``."""
 
     ensemble_size = 1
@@ -302,27 +301,7 @@ class PTRewardModel:
 
     # -- checkpoints ---------------------------------------------------------------------------
 
-    def state_dict(self) -> dict:
-        """A snapshot for resuming (tensors and plain values only: ``torch.load(weights_only=True)`` reads it)."""
-        return {
-            "model": copy.deepcopy(self.model.state_dict()),
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
-            "state_mean": torch.from_numpy(self.state_mean.copy()),
-            "state_std": torch.from_numpy(self.state_std.copy()),
-            "config": asdict(self.config),
-            "steps_done": self.steps_done,
-            "np_rng": self.np_rng.bit_generator.state,
-            "dropout_generator": self.dropout_generator.get_state(),
-        }
+    snapshot_name = "pt"
 
-    def load_state_dict(self, state: dict) -> None:
-        if state["config"] != asdict(self.config):
-            raise ClarifyError("pt: checkpoint was written with a different PTConfig")
-        mean, std = np.asarray(state["state_mean"]), np.asarray(state["state_std"])
-        if not (np.allclose(mean, self.state_mean) and np.allclose(std, self.state_std)):
-            raise ClarifyError("pt: checkpoint's state normalisation does not match this dataset")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.steps_done = int(state["steps_done"])
-        self.np_rng.bit_generator.state = state["np_rng"]
-        self.dropout_generator.set_state(state["dropout_generator"])
+    def _stateful(self) -> dict:
+        return {"model": self.model, "optimizer": self.optimizer}
