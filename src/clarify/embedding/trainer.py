@@ -44,6 +44,7 @@ from clarify.embedding.losses import (
 from clarify.errors import ClarifyError
 from clarify.feedback.buffer import PreferenceBuffer
 from clarify.feedback.labels import Label
+from clarify.nets.normalize import state_normalizer
 from clarify.nets.precision import cpu_bf16_support
 from clarify.nets.snapshot import TrainerSnapshot
 
@@ -85,9 +86,7 @@ class EncoderTrainer(TrainerSnapshot):
                 f"encoder: episodes reach timestep {int(timesteps.max())}, "
                 f"but config.max_timestep is {config.max_timestep}"
             )
-        observations = np.asarray(view.observations, np.float64)
-        self.state_mean = observations.mean(axis=0).astype(np.float32)
-        self.state_std = (observations.std(axis=0) + config.state_norm_eps).astype(np.float32)
+        self.state_mean, self.state_std = state_normalizer(view.observations, config.state_norm_eps)
         # The whole dataset lives on the device, so a batch is one gather there (no host copies).
         self._states = torch.as_tensor(self.normalize_states(view.observations), device=self.device)
         self._actions = torch.as_tensor(np.asarray(view.actions, np.float32), device=self.device)

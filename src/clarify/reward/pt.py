@@ -49,6 +49,7 @@ from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
+from clarify.nets.normalize import state_normalizer
 from clarify.nets.snapshot import TrainerSnapshot
 from clarify.nets.transformer import (
     TransformerBlock,
@@ -145,9 +146,7 @@ class PTRewardModel(TrainerSnapshot):
         self.device = torch.device(device)
         self.steps_done = 0
 
-        observations = np.asarray(view.observations, np.float64)
-        self.state_mean = observations.mean(axis=0).astype(np.float32)
-        self.state_std = (observations.std(axis=0) + config.state_norm_eps).astype(np.float32)
+        self.state_mean, self.state_std = state_normalizer(view.observations, config.state_norm_eps)
         states = (np.asarray(view.observations, np.float32) - self.state_mean) / self.state_std
         self._states = torch.as_tensor(states, dtype=torch.float32, device=self.device)
         self._actions = torch.as_tensor(np.asarray(view.actions, np.float32), device=self.device)
