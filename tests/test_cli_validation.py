@@ -1,5 +1,6 @@
 """Nothing is written before everything is validated: every bad option exits 2 with one line and leaves no file."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -90,6 +91,12 @@ def test_every_profile_resolves_to_a_valid_config():
     for name in PROFILES:
         config = resolve(name)
         assert isinstance(config, RunConfig) and config.encoder.segment_length == config.segment_length
+
+
+def test_long_profile_is_fast_with_longer_policy_learning():
+    fast, long = resolve("fast"), resolve("long")
+    assert dataclasses.replace(long, iql=fast.iql) == fast  # the same labels, reward model and encoder
+    assert long.iql.num_updates > fast.iql.num_updates and long.iql.eval_episodes > fast.iql.eval_episodes
 
 
 def test_paper_profile_computes_in_fp32_and_fast_may_use_bf16():

@@ -558,38 +558,49 @@ class RunConfig:
 
 # -- profiles ------------------------------------------------------------------------------------
 
+# The ``fast`` profile's labelling: reward, encoder and baselines sized for minutes on a CPU.
+_FAST_LABELLING: dict[str, Any] = {
+    "feedback": 500,
+    "reward": {"epochs": 20, "hidden_dim": 128},
+    "encoder": {
+        "hidden_dim": 64,
+        "n_layers": 2,
+        "n_heads": 2,
+        "batch_size": 64,
+        "recon_batch_size": 64,
+        "n_init_steps": 400,
+        "n_emb_steps": 40,
+        "bf16": "auto",
+    },
+    # PT: ~960 steps a run, 1.5-3 CPU-minutes; OPPO: ~4 CPU-minutes (benchmarks/baselines_throughput.py).
+    "pt": {"embed_dim": 64, "attention_dim": 64, "n_heads": 2, "batch_size": 64, "epochs": 20, "bf16": "auto"},
+    "oppo": {
+        "hidden_dim": 64,
+        "n_layers": 2,
+        "n_heads": 2,
+        "batch_size": 32,
+        "recon_batch_size": 32,
+        "num_updates": 1000,
+        "eval_every": 250,
+        "warmup_steps": 100,
+        "bf16": "auto",
+    },
+}
+
 PROFILES: dict[str, dict[str, Any]] = {
     # The paper's values, fp32 everywhere.
     "paper": {},
     # A CPU run of minutes that still shows the methods apart (README has the measured times).
     # Encoder at 1/32 of the paper's per-step work; bf16 matmuls where the CPU has native bf16.
     "fast": {
-        "feedback": 500,
-        "reward": {"epochs": 20, "hidden_dim": 128},
-        "encoder": {
-            "hidden_dim": 64,
-            "n_layers": 2,
-            "n_heads": 2,
-            "batch_size": 64,
-            "recon_batch_size": 64,
-            "n_init_steps": 400,
-            "n_emb_steps": 40,
-            "bf16": "auto",
-        },
+        **_FAST_LABELLING,
         "iql": {"num_updates": 20000, "eval_every": 5000, "eval_episodes": 10, "matmul_precision": "auto"},
-        # PT: ~960 steps a run, 1.5-3 CPU-minutes; OPPO: ~4 CPU-minutes (benchmarks/baselines_throughput.py).
-        "pt": {"embed_dim": 64, "attention_dim": 64, "n_heads": 2, "batch_size": 64, "epochs": 20, "bf16": "auto"},
-        "oppo": {
-            "hidden_dim": 64,
-            "n_layers": 2,
-            "n_heads": 2,
-            "batch_size": 32,
-            "recon_batch_size": 32,
-            "num_updates": 1000,
-            "eval_every": 250,
-            "warmup_steps": 100,
-            "bf16": "auto",
-        },
+    },
+    # fast's labelling with policy learning long enough for success rates to separate beyond
+    # seed noise on 2 CPU cores (issue 11's measured table): 50k IQL updates, 20 episodes an evaluation.
+    "long": {
+        **_FAST_LABELLING,
+        "iql": {"num_updates": 50000, "eval_every": 5000, "eval_episodes": 20, "matmul_precision": "auto"},
     },
     # Seconds, for tests.
     "smoke": {
@@ -620,7 +631,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         },
     },
 }
-ProfileName = Literal["paper", "fast", "smoke"]
+ProfileName = Literal["paper", "fast", "long", "smoke"]
 
 
 def apply_overrides(config: Any, overrides: dict[str, Any], where: str) -> Any:
