@@ -35,6 +35,18 @@ def test_info_cli_json(tmp_path, tiny_dataset, capsys):
     assert info["episode_return"]["max"] == pytest.approx(returns.max(), rel=1e-5)
 
 
+def test_return_trend_reads_each_run_in_step_order():
+    # 12 episodes = three runs of 4; episode k returns 10 * (k mod 4) + 100 * run: each run learns.
+    episode_returns = np.array([10.0 * (k % 4) + 100.0 * (k // 4) for k in range(12)])
+    rewards = np.repeat(episode_returns / 10, 10)
+    data = synthetic_dataset(episodes=12, length=10, rewards=rewards)
+    trend = data.return_trend()
+    assert trend == {"runs": 3, "first_quarter": pytest.approx(100.0), "last_quarter": pytest.approx(130.0)}
+    # 10 episodes do not divide into three runs: one run, its first and last two episodes
+    one = synthetic_dataset(episodes=10, length=10, rewards=np.repeat(np.arange(10.0), 10)).return_trend()
+    assert one == {"runs": 1, "first_quarter": pytest.approx(5.0), "last_quarter": pytest.approx(85.0)}
+
+
 def _corrupt(path, mutate):
     with h5py.File(path, "r+") as f:
         mutate(f)

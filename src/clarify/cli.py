@@ -49,7 +49,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 # -- data --------------------------------------------------------------------------------------
 def _describe(info: dict, path: Path) -> str:
-    ret = info["episode_return"]
+    ret, trend = info["episode_return"], info["return_trend"]
     lines = [
         f"{path}",
         f"  task          {info['task']}  (source {info['source']}, quality {info['quality']}, seed {info['seed']})",
@@ -57,6 +57,8 @@ def _describe(info: dict, path: Path) -> str:
         f"({info['episode_length']['min']}-{info['episode_length']['max']} steps)",
         f"  obs / act     {info['obs_dim']} / {info['act_dim']}",
         f"  return        mean {ret['mean']:.1f}  min {ret['min']:.1f}  max {ret['max']:.1f}  std {ret['std']:.1f}",
+        f"  learning      mean return {trend['first_quarter']:.1f} in the first quarter of each run's episodes, "
+        f"{trend['last_quarter']:.1f} in the last ({trend['runs']} run(s))",
         f"  r_avg         {info['r_avg']:.4f}  (skip threshold at eps=0.5, H=50: {0.5 * 50 * info['r_avg']:.2f})",
     ]
     if info["episode_success_rate"] is not None:

@@ -9,6 +9,9 @@ import numpy as np
 from clarify.errors import ClarifyError
 from clarify.tasks import TaskSpec, get_task
 
+RUNS_PER_FILE = 3
+"""LiRE's data (and ours) concatenates three SAC runs' buffers, each in step order."""
+
 ACTION_LIMIT = 1.0
 """Every task's actions lie in [-1, 1] (``clarify.tasks.envs``)."""
 ACTION_TOLERANCE = 1e-4
@@ -125,6 +128,20 @@ class OfflineDataset:
             episode_lengths=self.episode_lengths,
         )
 
+    def return_trend(self) -> dict:
+        """Mean return of the first and last quarter of each run's episodes (the file is taken as
+        ``RUNS_PER_FILE`` equal consecutive runs when its episodes divide so, else as one run): a
+        replay buffer of a learning agent returns more in its later episodes."""
+        returns = self.episode_returns()
+        runs = RUNS_PER_FILE if len(returns) % RUNS_PER_FILE == 0 and len(returns) >= 4 * RUNS_PER_FILE else 1
+        per_run = returns.reshape(runs, -1)
+        quarter = max(1, per_run.shape[1] // 4)
+        return {
+            "runs": runs,
+            "first_quarter": float(per_run[:, :quarter].mean()),
+            "last_quarter": float(per_run[:, -quarter:].mean()),
+        }
+
     def info(self) -> dict:
         """Summary statistics, as printed by ``clarify data info``."""
         spec = self.spec
@@ -148,6 +165,7 @@ class OfflineDataset:
                 "max": float(returns.max()),
                 "std": float(returns.std()),
             },
+            "return_trend": self.return_trend(),
             "episode_success_rate": None if success is None else float(success.mean()),
             "has_physics_state": self.qpos is not None,
             "has_true_next_observations": self.next_observations_recorded,

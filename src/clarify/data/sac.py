@@ -45,7 +45,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from clarify.data.dataset import OfflineDataset
+from clarify.data.dataset import RUNS_PER_FILE, OfflineDataset
 from clarify.errors import ClarifyError
 from clarify.nets.precision import resolve_matmul_dtype
 from clarify.nets.stacked import StackedMLP
@@ -55,8 +55,7 @@ from clarify.tasks.envs import make_env
 
 TensorOrArray = TypeVar("TensorOrArray", torch.Tensor, np.ndarray)
 
-N_RUNS = 3
-"""LiRE concatenates the replay buffers of three SAC seeds."""
+N_RUNS = RUNS_PER_FILE
 STEPS_PER_QUALITY = 100_000
 """Quality q keeps the first q x 100,000 transitions of each run."""
 MAX_QUALITY = 10.0

@@ -31,14 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
-from clarify.data.dataset import OfflineDataset
+from clarify.data.dataset import RUNS_PER_FILE, OfflineDataset
 from clarify.errors import ClarifyError
 from clarify.runs import RunLock
 from clarify.tasks import TaskSpec, check_seed, get_task
 from clarify.tasks.envs import N_VARIATIONS, make_env
 
-N_RUNS = 3
-"""LiRE concatenates the buffers of three SAC seeds."""
+N_RUNS = RUNS_PER_FILE
 RUN_STEPS = 1_000_000
 """Length of the SAC runs whose buffers LiRE saved; quality 10 is a whole run."""
 STEPS_PER_QUALITY = 100_000
