@@ -87,6 +87,28 @@ def test_resume_after_interruption_loses_no_label(dataset_path, tmp_path, monkey
     assert any(e["event"] == "resume" for e in RunDir(tmp_path / "cut").read_metrics())
 
 
+def test_a_kill_before_the_first_answer_resumes_the_pending_batch(dataset_path, tmp_path, monkeypatch):
+    path, _ = dataset_path
+    config = resolve("smoke", {"task": "dial-turn", "method": "mr", "feedback": 100})
+    Run(config, path, tmp_path / "ref", progress=False).execute()
+    original = ScriptedTeacher.label
+
+    def killed(self, queries):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ScriptedTeacher, "label", killed)
+    with pytest.raises(KeyboardInterrupt):
+        Run(config, path, tmp_path / "cut", progress=False).execute()
+    assert (tmp_path / "cut" / "checkpoints" / "loop.pt").is_file()  # the first batch was proposed
+    monkeypatch.setattr(ScriptedTeacher, "label", original)
+    Run(config, path, tmp_path / "cut", progress=False).execute()
+    resume = [e for e in RunDir(tmp_path / "cut").read_metrics() if e["event"] == "resume"]
+    assert len(resume) == 1 and resume[0]["labels"] == 0 and resume[0]["pending"] > 0
+    with np.load(tmp_path / "ref" / "labels.npz") as a, np.load(tmp_path / "cut" / "labels.npz") as b:
+        for key in ("start0", "start1", "label", "round"):
+            np.testing.assert_array_equal(a[key], b[key])
+
+
 def test_iql_gt_needs_no_labels(dataset_path, tmp_path):
     path, _ = dataset_path
     summary = Run(resolve("smoke", {"task": "dial-turn", "method": "iql-gt"}), path, tmp_path / "gt",

@@ -187,7 +187,7 @@ class Run:
         dropped = self.dir.drop_metrics(
             lambda r: r.get("event") == "round" and r.get("round", -1) >= self.closed_rounds
         )
-        if len(self.buffer):
+        if models is not None or progress is not None:  # a kill before the first answer resumes too
             self.dir.log(
                 "resume",
                 closed_rounds=self.closed_rounds,
