@@ -29,20 +29,23 @@ from clarify.feedback.labels import Label
 from clarify.runs import read_json
 
 
-def label_positions(labels: dict[str, np.ndarray], segments: SegmentIndex, rewards: np.ndarray) -> dict:
-    """The three medians above for one run's ``labels.npz`` arrays."""
-    all_returns = np.sort(segments.segment_sums(rewards, segments.starts))
-    first = segments.segment_sums(rewards, labels["start0"])
-    second = segments.segment_sums(rewards, labels["start1"])
+def label_positions(labels: dict[str, np.ndarray], segments: SegmentIndex, rewards: np.ndarray,
+                    sorted_returns: np.ndarray) -> dict | None:
+    """The three medians above for one run's ``labels.npz`` arrays (None when nothing was answered).
+    ``sorted_returns``: every segment's true return, sorted."""
     clear = np.isin(labels["label"], (Label.FIRST, Label.SECOND))
-    better, worse = np.maximum(first, second)[clear], np.minimum(first, second)[clear]
+    if not clear.any():
+        return None  # iql-gt asks nothing
+    first = segments.segment_sums(rewards, labels["start0"][clear])
+    second = segments.segment_sums(rewards, labels["start1"][clear])
+    better, worse = np.maximum(first, second), np.minimum(first, second)
 
     def percentile(values: np.ndarray) -> np.ndarray:
-        return np.searchsorted(all_returns, values) / len(all_returns)
+        return np.searchsorted(sorted_returns, values) / len(sorted_returns)
 
     return {
         "clear": int(clear.sum()),
-        "gap_sd": float(np.median(better - worse) / all_returns.std()),
+        "gap_sd": float(np.median(better - worse) / sorted_returns.std()),
         "better_pct": float(np.median(percentile(better))),
         "worse_pct": float(np.median(percentile(worse))),
     }
@@ -57,20 +60,23 @@ def main() -> None:
 
     dataset = load_dataset(args.dataset)
     rewards = dataset.rewards.astype(np.float64)
-    task = dataset.info()["task"]
+    by_length: dict[int, tuple[SegmentIndex, np.ndarray]] = {}  # segments and their sorted returns, once a length
     rows = []
     for labels_file in sorted(Path(args.root).rglob("labels.npz")):
         run = labels_file.parent
         config = read_json(run / "config.json")
-        if config.get("task") != task:
+        if config.get("task") != dataset.task:
             continue
-        segments = SegmentIndex.of(dataset, int(config.get("segment_length", 50)))
+        length = int(config.get("segment_length", 50))
+        if length not in by_length:
+            segments = SegmentIndex.of(dataset, length)
+            by_length[length] = segments, np.sort(segments.segment_sums(rewards, segments.starts))
         with np.load(labels_file) as npz:
             labels = {key: npz[key] for key in npz.files}
-        if not np.isin(labels["label"], (Label.FIRST, Label.SECOND)).any():
-            continue  # iql-gt asks nothing
-        rows.append({"run": str(run), "method": config.get("method"), "seed": config.get("seed"),
-                     **label_positions(labels, segments, rewards)})
+        segments, sorted_returns = by_length[length]
+        positions = label_positions(labels, segments, rewards, sorted_returns)
+        if positions is not None:
+            rows.append({"run": str(run), "method": config.get("method"), "seed": config.get("seed"), **positions})
     for row in rows:
         if args.json:
             print(json.dumps(row))
@@ -78,7 +84,7 @@ def main() -> None:
             print(f"{row['method']:>8} seed {row['seed']}: {row['clear']:3d} clear, gap {row['gap_sd']:.2f} sd, "
                   f"better segment at {row['better_pct']:.2f}, worse at {row['worse_pct']:.2f}  ({row['run']})")
     if not rows:
-        raise SystemExit(f"no run of task {task} with labels.npz under {args.root}")
+        raise SystemExit(f"no run of task {dataset.task} with labels.npz under {args.root}")
 
 
 if __name__ == "__main__":

@@ -55,7 +55,6 @@ from clarify.tasks.envs import make_env
 
 TensorOrArray = TypeVar("TensorOrArray", torch.Tensor, np.ndarray)
 
-N_RUNS = RUNS_PER_FILE
 STEPS_PER_QUALITY = 100_000
 """Quality q keeps the first q x 100,000 transitions of each run."""
 MAX_QUALITY = 10.0
@@ -355,7 +354,7 @@ def _set_env_rng_state(env, state: dict) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def run_seeds(seed: int, n_runs: int = N_RUNS) -> list[int]:
+def run_seeds(seed: int, n_runs: int = RUNS_PER_FILE) -> list[int]:
     """The env seed of each run of dataset seed ``seed`` (distinct 32-bit seeds)."""
     return [int(s) for s in np.random.SeedSequence(seed).generate_state(n_runs)]
 
@@ -435,7 +434,7 @@ def generate_sac(
     work_dir: str | os.PathLike | None = None,
     *,
     settings: SACSettings | None = None,
-    n_runs: int = N_RUNS,
+    n_runs: int = RUNS_PER_FILE,
     on_step: Callable[[int], None] | None = None,
 ) -> OfflineDataset:
     """Train ``n_runs`` SAC agents on ``task``'s true reward and return their replay buffers.

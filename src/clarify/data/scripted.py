@@ -37,7 +37,6 @@ from clarify.runs import RunLock
 from clarify.tasks import TaskSpec, check_seed, get_task
 from clarify.tasks.envs import N_VARIATIONS, make_env
 
-N_RUNS = RUNS_PER_FILE
 RUN_STEPS = 1_000_000
 """Length of the SAC runs whose buffers LiRE saved; quality 10 is a whole run."""
 STEPS_PER_QUALITY = 100_000
@@ -141,9 +140,9 @@ def plan_episodes(quality: float, horizon: int, episodes: int | None = None) -> 
     ``quality x 100,000`` steps, so a smaller ``episodes`` draws the same mix of skill levels.
     """
     if episodes is None:
-        per_run = [full_size_episodes(quality, horizon)] * N_RUNS
+        per_run = [full_size_episodes(quality, horizon)] * RUNS_PER_FILE
     else:
-        per_run = [episodes // N_RUNS + (run < episodes % N_RUNS) for run in range(N_RUNS)]
+        per_run = [episodes // RUNS_PER_FILE + (run < episodes % RUNS_PER_FILE) for run in range(RUNS_PER_FILE)]
     span = quality * STEPS_PER_QUALITY
     return [
         EpisodePlan(run, index, (index + 0.5) / n * span)
