@@ -23,6 +23,7 @@ from clarify.sweep import (
     Progress,
     build_grid,
     check_or_write_sweep_file,
+    extend_grid,
     parse_list,
     parse_set,
 )
@@ -117,6 +118,57 @@ def test_another_grid_on_the_same_directory_is_refused(tmp_path):
     assert main(["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
                  "--profile", "smoke", "--out", str(tmp_path)]) == 2
     assert (tmp_path / SWEEP_FILE).read_text() == before
+
+
+def test_extend_adds_cells_and_refuses_to_move_stored_ones(tmp_path, capsys):
+    grid = build_grid(tasks="dial-turn", methods="mr,iql-gt", seeds="0", skip_rates="0.5", profile="smoke")
+    check_or_write_sweep_file(tmp_path, grid, ["first"])
+    before = (tmp_path / SWEEP_FILE).read_text()
+    more = ["sweep", "--tasks", "dial-turn", "--methods", "oprl", "--seeds", "0,1", "--skip-rates", "0.5",
+            "--profile", "smoke", "--out", str(tmp_path)]
+    assert main([*more, "--dry-run"]) == 2  # a dry run checks the stored grid too
+    assert "use another --out, the same grid, or --extend" in capsys.readouterr().err
+    assert main([*more, "--dry-run", "--extend"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert listed[-1] == "4 cells; nothing written"
+    assert {"dial-turn/mr/eps0.5/seed0", "dial-turn/iql-gt/eps0.5/seed0", "dial-turn/oprl/eps0.5/seed1"} <= set(listed)
+    assert (tmp_path / SWEEP_FILE).read_text() == before
+
+    union = extend_grid(tmp_path, build_grid(tasks="dial-turn", methods="oprl", seeds="0,1", skip_rates="0.5",
+                                             profile="smoke"))
+    assert check_or_write_sweep_file(tmp_path, union, ["second"], extend=True) is True
+    stored = json.loads((tmp_path / SWEEP_FILE).read_text())
+    assert len(stored["cells"]) == 4 and len(stored["blocks"]) == 2
+    assert stored["command"] == ["first"] and [e["command"] for e in stored["extended"]] == [["second"]]
+    # the same union again is a plain resume; the original grid alone is now "another sweep"
+    assert check_or_write_sweep_file(tmp_path, union, ["third"]) is True
+    with pytest.raises(ClarifyError, match="drops 2 cell"):
+        check_or_write_sweep_file(tmp_path, grid, ["fourth"])
+
+    # a second profile would put the profile into every path: the stored cells' directories would move
+    after = (tmp_path / SWEEP_FILE).read_text()
+    assert main(["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
+                 "--profile", "fast", "--extend", "--out", str(tmp_path)]) == 2
+    assert "would move 4 of the stored cells" in capsys.readouterr().err
+    assert (tmp_path / SWEEP_FILE).read_text() == after
+
+
+def test_an_extended_sweep_runs_only_the_new_cells(tmp_path):
+    out = tmp_path / "sweep"
+    options = ["sweep", "--tasks", "dial-turn", "--seeds", "0", "--skip-rates", "0.5", *TINY, "--workers", "1",
+               "--out", str(out)]
+    assert main([*options, "--methods", "mr"]) == 0
+    first = summaries(out)
+    assert list(first) == ["dial-turn/mr/eps0.5/seed0"]
+    assert main([*options, "--methods", "oprl", "--extend"]) == 0
+    assert len(json.loads((out / SWEEP_FILE).read_text())["blocks"]) == 2
+    after = summaries(out)
+    assert set(after) == {"dial-turn/mr/eps0.5/seed0", "dial-turn/oprl/eps0.5/seed0"}
+    assert after["dial-turn/mr/eps0.5/seed0"] == first["dial-turn/mr/eps0.5/seed0"]  # not re-run
+    assert len(list((out / "data").glob("*.h5"))) == 1  # the dataset is shared, not made again
+    assert main(["report", str(out)]) == 0
+    table = (out / "report" / "table1.md").read_text()
+    assert "| 0.5 | mr |" in table and "| 0.5 | oprl |" in table
 
 
 def test_progress_lines_and_eta_off_a_terminal():

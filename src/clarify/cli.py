@@ -340,7 +340,7 @@ def cmd_label_calibrate(args: argparse.Namespace) -> int:
 
 # -- sweep and report -------------------------------------------------------------------------
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from clarify.sweep import build_grid, run_sweep
+    from clarify.sweep import build_grid, check_sweep_dir, run_sweep
 
     grid = build_grid(
         tasks=args.tasks,
@@ -358,6 +358,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         data_seed=args.data_seed,
     )
     if args.dry_run:
+        grid = check_sweep_dir(Path(args.out).resolve(), grid, args.extend)
         print("\n".join([*(f"note: {n}" for n in grid.notes), *(c.path for c in grid.cells)]))
         print(f"{len(grid.cells)} cells; nothing written")
         return 0
@@ -370,6 +371,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         ray_temp_dir=args.ray_temp_dir,
         cpus_per_cell=args.cpus_per_cell,
         gpus_per_cell=args.gpus_per_cell,
+        extend=args.extend,
     )
     return 1 if result.failed else 0
 
@@ -550,7 +552,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="GPUs a Ray cell on cuda asks for; a fraction shares a GPU (default: 1)",
     )
-    p.add_argument("--dry-run", action="store_true", help="list the cells and exit; nothing is written")
+    p.add_argument(
+        "--extend",
+        action="store_true",
+        help="add this grid's cells to the sweep already in --out (its cells keep their directories; "
+        "finished ones are not re-run)",
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the cells (checked against --out's sweep) and exit; nothing is written",
+    )
     p.add_argument("--out", required=True, help="sweep directory (re-run the same command to resume)")
     p.set_defaults(func=cmd_sweep)
 

@@ -537,25 +537,80 @@ def _cell_keys(payload: dict) -> dict[str, str]:
     return {c["path"]: json.dumps(jsonable(c), sort_keys=True) for c in payload.get("cells", [])}
 
 
-def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str]) -> bool:
+def _differences(mine: dict[str, str], theirs: dict[str, str]) -> dict[str, list[str]]:
+    """The cells ``mine`` adds to, drops from and changes in ``theirs`` (path -> settings)."""
+    return {
+        "adds": sorted(set(mine) - set(theirs)),
+        "drops": sorted(set(theirs) - set(mine)),
+        "changes": sorted(k for k in set(mine) & set(theirs) if mine[k] != theirs[k]),
+    }
+
+
+def _describe(differences: dict[str, list[str]]) -> str:
+    return "; ".join(f"{label} {len(x)} cell(s), e.g. {x[0]}" for label, x in differences.items() if x)
+
+
+def extend_grid(root: Path, grid: Grid) -> Grid:
+    """The sweep stored in ``root`` with ``grid``'s cells added (``clarify sweep --extend``).
+
+    The union is expanded from both grids' blocks, so each cell's directory is named by what varies
+    over the union; an extension that would rename, change or drop a stored cell is refused (its
+    run directory would be orphaned), e.g. a second profile when the stored cells' paths name none.
+    """
+    stored = load_sweep(root)
+    if stored is None:
+        return grid
+    try:
+        blocks = [Block(**b) for b in stored.get("blocks", [])]
+    except TypeError as exc:
+        raise ClarifyError(f"{root / SWEEP_FILE}: its blocks cannot be read ({exc})") from None
+    union_blocks = blocks + grid.blocks
+    cells = expand(union_blocks)
+    for cell in cells:
+        check_cell(cell)
+    union = Grid(union_blocks, stored.get("preset") if grid.preset in (None, stored.get("preset")) else None,
+                 cells, grid.notes)
+    differences = _differences(_cell_keys(grid_payload(union)), _cell_keys(stored))
+    touched = differences["drops"] + differences["changes"]
+    if touched:
+        raise ClarifyError(
+            f"{root}: this grid would move {len(touched)} of the stored cells to other directories or change them "
+            f"(e.g. {touched[0]}; a cell's path names what varies over the whole sweep); use another --out"
+        )
+    return union
+
+
+def _compare_with_stored(root: Path, stored: Any, payload: dict, extend: bool) -> bool:
+    """True when ``payload`` adds cells to the stored sweep (allowed with ``extend`` only), False when it
+    asks for the same cells; any other grid is a one-line ClarifyError."""
+    if not isinstance(stored, dict) or "cells" not in stored:
+        raise ClarifyError(f"{root / SWEEP_FILE}: not a sweep file")
+    differences = _differences(_cell_keys(payload), _cell_keys(stored))
+    if not any(differences.values()):
+        return False
+    if extend and not differences["drops"] and not differences["changes"]:
+        return True
+    raise ClarifyError(
+        f"{root} holds another sweep (this grid {_describe(differences)}); "
+        "use another --out, the same grid, or --extend to add cells"
+    )
+
+
+def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str], extend: bool = False) -> bool:
     """Write ``sweep.json`` (returns False) or check that the stored one asks for the same cells
-    (returns True); another grid is a one-line ClarifyError."""
+    (returns True); another grid is a one-line ClarifyError. With ``extend``, ``grid`` may add
+    cells to the stored ones (it is then the union from ``extend_grid``) and the file is rewritten."""
     path = root / SWEEP_FILE
     payload = grid_payload(grid)
-    if path.exists():
-        stored = read_json(path)
-        if not isinstance(stored, dict) or "cells" not in stored:
-            raise ClarifyError(f"{path}: not a sweep file")
-        mine, theirs = _cell_keys(payload), _cell_keys(stored)
-        if mine != theirs:
-            added, gone = sorted(set(mine) - set(theirs)), sorted(set(theirs) - set(mine))
-            changed = sorted(k for k in set(mine) & set(theirs) if mine[k] != theirs[k])
-            what = "; ".join(f"{label} {len(x)} cell(s), e.g. {x[0]}" for label, x in
-                             (("adds", added), ("drops", gone), ("changes", changed)) if x)
-            raise ClarifyError(f"{root} holds another sweep (this grid {what}); use another --out or the same grid")
-        return True
-    write_json(path, {**payload, "created": _now(), "command": command})
-    return False
+    if not path.exists():
+        write_json(path, {**payload, "created": _now(), "command": command})
+        return False
+    stored = read_json(path)
+    if _compare_with_stored(root, stored, payload, extend):
+        extensions = [*stored.get("extended", []), {"time": _now(), "command": command}]
+        write_json(path, {**payload, "created": stored.get("created"), "command": stored.get("command"),
+                          "extended": extensions})
+    return True
 
 
 def load_sweep(root: Path) -> dict | None:
@@ -912,6 +967,18 @@ def _finished_state(root: Path, cell: Cell) -> str | None:
     return "finished"
 
 
+def check_sweep_dir(root: Path, grid: Grid, extend: bool = False) -> Grid:
+    """The grid a sweep in ``root`` would run (the union with the stored one for ``extend``), or the
+    ClarifyError it would stop with; nothing is written."""
+    if root.exists() and not root.is_dir():
+        raise ClarifyError(f"{root}: exists and is not a directory")
+    if (root / SWEEP_FILE).exists():
+        if extend:
+            grid = extend_grid(root, grid)
+        _compare_with_stored(root, read_json(root / SWEEP_FILE), grid_payload(grid), extend)
+    return grid
+
+
 def run_sweep(
     grid: Grid,
     out: str | Path,
@@ -924,8 +991,11 @@ def run_sweep(
     progress: bool | None = None,
     stream=None,
     command: list[str] | None = None,
+    extend: bool = False,
 ) -> SweepResult:
-    """Run every cell of ``grid`` under ``out`` (resuming what an earlier call left unfinished)."""
+    """Run every cell of ``grid`` under ``out`` (resuming what an earlier call left unfinished).
+
+    ``extend``: add ``grid``'s cells to the sweep already in ``out`` and run the union's unfinished cells."""
     stream = stream or sys.stdout
     root = Path(out).resolve()
     if backend not in ("local", "ray"):
@@ -936,13 +1006,12 @@ def run_sweep(
         raise ClarifyError(f"--cpus-per-cell must be > 0, got {cpus_per_cell}")
     if gpus_per_cell <= 0 or (gpus_per_cell > 1 and not float(gpus_per_cell).is_integer()):  # Ray's rule
         raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
-    if root.exists() and not root.is_dir():
-        raise ClarifyError(f"{root}: exists and is not a directory")
-    if (root / SWEEP_FILE).exists():  # refuse another grid before taking any lock or writing anything
-        check_or_write_sweep_file(root, grid, command or [])
+    check_sweep_dir(root, grid, extend)  # refuse another grid before taking any lock or writing anything
     start = time.time()
     with RunLock(root, directory=True):
-        resumed = check_or_write_sweep_file(root, grid, command or sys.argv)
+        if extend:  # again, under the lock: the stored grid is the one to extend
+            grid = extend_grid(root, grid)
+        resumed = check_or_write_sweep_file(root, grid, command or sys.argv, extend)
         (root / DATA_DIR).mkdir(exist_ok=True)
         for note in grid.notes:
             print(f"note: {note}", file=stream)
