@@ -153,14 +153,17 @@ def test_extend_adds_cells_and_refuses_to_move_stored_ones(tmp_path, capsys):
     assert (tmp_path / SWEEP_FILE).read_text() == after
 
 
-def test_an_extended_sweep_runs_only_the_new_cells(tmp_path):
+def test_an_extended_sweep_runs_only_the_new_cells(tmp_path, capsys):
     out = tmp_path / "sweep"
     options = ["sweep", "--tasks", "dial-turn", "--seeds", "0", "--skip-rates", "0.5", *TINY, "--workers", "1",
                "--out", str(out)]
     assert main([*options, "--methods", "mr"]) == 0
     first = summaries(out)
     assert list(first) == ["dial-turn/mr/eps0.5/seed0"]
+    capsys.readouterr()
     assert main([*options, "--methods", "oprl", "--extend"]) == 0
+    printed = capsys.readouterr().out
+    assert "(1 finished before, 1 to run) " in printed and "[extended by 1 cell(s)]" in printed
     assert len(json.loads((out / SWEEP_FILE).read_text())["blocks"]) == 2
     after = summaries(out)
     assert set(after) == {"dial-turn/mr/eps0.5/seed0", "dial-turn/oprl/eps0.5/seed0"}

@@ -1009,9 +1009,11 @@ def run_sweep(
     check_sweep_dir(root, grid, extend)  # refuse another grid before taking any lock or writing anything
     start = time.time()
     with RunLock(root, directory=True):
+        stored = load_sweep(root)
         if extend:  # again, under the lock: the stored grid is the one to extend
             grid = extend_grid(root, grid)
         resumed = check_or_write_sweep_file(root, grid, command or sys.argv, extend)
+        added = len(grid.cells) - len(stored["cells"]) if stored is not None else 0
         (root / DATA_DIR).mkdir(exist_ok=True)
         for note in grid.notes:
             print(f"note: {note}", file=stream)
@@ -1036,9 +1038,10 @@ def run_sweep(
         else:
             engine = LocalBackend(workers)
         where = f"Ray at {engine.address}" if backend == "ray" else f"{engine.workers} local worker process(es)"
+        state = f" [extended by {added} cell(s)]" if added else " [resumed]" if resumed else ""
         print(f"sweep {root}: {len(grid.cells)} cells ({len(skipped)} finished before, {len(todo)} to run"
               f"{f', {retry} of them failed before' if retry else ''}) on {where}, "
-              f"{engine.threads} torch thread(s) each" + (" [resumed]" if resumed else ""), file=stream, flush=True)
+              f"{engine.threads} torch thread(s) each{state}", file=stream, flush=True)
         board = Progress(len(grid.cells), len(skipped), engine.workers, progress, stream)
         board.failed = len(failed)
         finished: list[str] = []
