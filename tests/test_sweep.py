@@ -174,6 +174,19 @@ def test_an_extended_sweep_runs_only_the_new_cells(tmp_path, capsys):
     assert "| 0.5 | mr |" in table and "| 0.5 | oprl |" in table
 
 
+def test_cells_run_seed_major_across_datasets(tmp_path):
+    """Two tasks (two datasets) on one worker: the cells start in grid order, every task's seed 0 before
+    any seed 1, so a sweep stopped early leaves whole tables with fewer seeds."""
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--tasks", "dial-turn,hammer", "--methods", "mr", "--seeds", "0,1", "--skip-rates", "0.5",
+                 *TINY, "--workers", "1", "--out", str(out)]) == 0
+    log = [json.loads(line) for line in (out / "cells.jsonl").read_text().splitlines()]
+    started = [r["cell"] for r in log if r["status"] == "submitted"]
+    assert started == ["dial-turn/mr/eps0.5/seed0", "hammer/mr/eps0.5/seed0",
+                       "dial-turn/mr/eps0.5/seed1", "hammer/mr/eps0.5/seed1"]
+    assert [r["cell"] for r in log if r["status"] == "finished"] == started  # one worker: one at a time
+
+
 def test_progress_lines_and_eta_off_a_terminal():
     stream = io.StringIO()
     board = Progress(total=6, done=1, workers=2, live=False, stream=stream)

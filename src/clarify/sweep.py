@@ -1063,13 +1063,16 @@ def run_sweep(
 
 
 def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: list[str], failed: dict) -> None:
-    """Datasets first (each once), then each cell as soon as its dataset exists."""
+    """Datasets first (each once), then the cells in grid order (seed-major: a sweep stopped early
+    leaves whole tables with fewer seeds), each as soon as a worker is free and its dataset exists."""
     by_data: dict[str, list[Cell]] = {}
     for cell in todo:
         by_data.setdefault(cell.data.filename, []).append(cell)
     in_flight: dict[Any, tuple[str, Any]] = {}  # handle -> ("data", filename) | ("cell", Cell)
     started: dict[str, float] = {}
     waiting = len(todo)
+    queue = list(todo)  # the cells not yet submitted, in grid order
+    ready: set[str] = set()  # datasets that exist
 
     def submit_cell(cell: Cell) -> None:
         handle = engine.submit_cell(cell.to_dict(), str(root), cell.config().device)
@@ -1088,6 +1091,17 @@ def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: l
     def submit_data(filename: str) -> None:
         data = dataclasses.asdict(by_data[filename][0].data)
         in_flight[engine.submit_data(data, str(root / DATA_DIR / filename))] = ("data", filename)
+
+    def fill_workers() -> None:
+        # A local pool runs what it is given first come, first served: hand it a cell only when a worker is
+        # free. Ray gets every ready cell at once (in grid order), so that an autoscaling cluster sees them.
+        limit = engine.workers if engine.name == "local" else len(todo)
+        while queue and sum(kind == "cell" for kind, _ in in_flight.values()) < limit:
+            cell = next((c for c in queue if c.data.filename in ready), None)
+            if cell is None:
+                return
+            queue.remove(cell)
+            submit_cell(cell)
 
     for filename in by_data:
         submit_data(filename)
@@ -1113,13 +1127,14 @@ def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: l
                 if error is None:
                     if outcome.get("generated"):
                         board.note(f"dataset {what} generated in {_duration(outcome['seconds'])}")
-                    for cell in by_data[what]:
-                        submit_cell(cell)
+                    ready.add(what)
                 else:
                     message = f"dataset {DATA_DIR}/{what}: {_one_line(str(error))}"
                     for cell in by_data[what]:
+                        queue.remove(cell)
                         waiting -= 1
                         fail(cell, message)
+                fill_workers()
                 continue
             cell = what
             waiting -= 1
@@ -1135,4 +1150,5 @@ def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: l
                 score = outcome.get("last5_mean")
                 board.note(f"done    {cell.path} in {_duration(outcome['seconds'])}"
                            + (f" (last-5 mean {score:.1f})" if score is not None else ""))
+            fill_workers()
     board.update(0, 0)
