@@ -176,9 +176,10 @@ def test_clarify_method_runs_and_plots(dataset_path, tmp_path, capsys):
         assert (run.figures / name).is_file(), name
 
 
-def test_a_kill_during_policy_learning_resumes_to_the_uninterrupted_curve(dataset_path, tmp_path, monkeypatch):
+@pytest.mark.parametrize("method", ["mr", "oppo"])  # IQL's learner and OPPO's own: both checkpoint their policy
+def test_a_kill_during_policy_learning_resumes_to_the_uninterrupted_curve(dataset_path, tmp_path, monkeypatch, method):
     path, _ = dataset_path
-    config = resolve("smoke", {"task": "dial-turn", "method": "mr", "feedback": 50})
+    config = resolve("smoke", {"task": "dial-turn", "method": method, "feedback": 50})
     reference = Run(config, path, tmp_path / "ref", progress=False).execute()
 
     from clarify.policy.evaluate import PolicyEvaluator

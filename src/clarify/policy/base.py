@@ -44,7 +44,7 @@ class PolicyLearner(Protocol):
         labels directly, such as OPPO); ``queries``/``labels``: the run's labelled pairs.
         ``evaluate`` plays the evaluation episodes; ``on_eval(step, score, losses)`` is called after
         each. ``on_checkpoint(state)`` is called after each evaluation with a resumable state (plain
-        tensors / dicts / lists); passing that state back as ``resume`` continues from it, so a
-        resumed run's curve equals an uninterrupted one's.
+        tensors / dicts / lists) whose ``"step"`` is the number of updates done; passing that state
+        back as ``resume`` continues from it, so a resumed run's curve equals an uninterrupted one's.
         """
         ...

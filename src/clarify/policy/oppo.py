@@ -476,7 +476,7 @@ class OPPOLearner(TrainerSnapshot):
                 curve.append((step, score))
                 on_eval(step, score, losses)
                 if on_checkpoint is not None:
-                    on_checkpoint({**self.state_dict(), "curve": [list(point) for point in curve]})
+                    on_checkpoint({**self.state_dict(), "step": step, "curve": [list(point) for point in curve]})
         snapshot = OPPOPolicy(
             copy.deepcopy(self.policy).eval(),
             self.z_star.detach().clone(),
