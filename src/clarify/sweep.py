@@ -761,6 +761,9 @@ class LocalBackend:
 
     name = "local"
     address: str | None = None
+    hold_back = True
+    """The pool runs what it is given first come, first served: the scheduler hands it a cell only
+    when a worker is free, so cells start in grid order."""
 
     def __init__(self, workers: int | None = None):
         import concurrent.futures as cf
@@ -816,6 +819,8 @@ class RayBackend:
     """
 
     name = "ray"
+    hold_back = False
+    """Ray gets every ready cell at once (in grid order), so that an autoscaling cluster sees them."""
 
     def __init__(self, address: str | None = None, workers: int | None = None, cpus_per_cell: float = 1.0,
                  temp_dir: str | None = None, gpus_per_cell: float = 1.0):
@@ -1093,9 +1098,7 @@ def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: l
         in_flight[engine.submit_data(data, str(root / DATA_DIR / filename))] = ("data", filename)
 
     def fill_workers() -> None:
-        # A local pool runs what it is given first come, first served: hand it a cell only when a worker is
-        # free. Ray gets every ready cell at once (in grid order), so that an autoscaling cluster sees them.
-        limit = engine.workers if engine.name == "local" else len(todo)
+        limit = engine.workers if engine.hold_back else len(todo)
         while queue and sum(kind == "cell" for kind, _ in in_flight.values()) < limit:
             cell = next((c for c in queue if c.data.filename in ready), None)
             if cell is None:
