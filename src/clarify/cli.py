@@ -108,6 +108,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
             seed=args.seed,
             workers=args.workers,
             progress=not args.json,
+            source=args.source,
         )
     info = dataset.info() | {"no_cop_share": no_cop_share(dataset), "path": str(out)}
     return _report(info, out, args.json)
@@ -133,6 +134,33 @@ def cmd_data_info(args: argparse.Namespace) -> int:
     dataset = load_dataset(path)
     info = dataset.info() | {"no_cop_share": no_cop_share(dataset), "path": str(path)}
     return _report(info, path, args.json)
+
+
+def cmd_data_probe(args: argparse.Namespace) -> int:
+    from clarify.probe import format_probe, probe
+
+    seeds = tuple(_int_list(args.seeds, "--seeds"))
+    rows = tuple(r for r in args.rows.split(",") if r)
+
+    def show(result: dict) -> None:
+        if not args.json:
+            score, where = result["score"], result["run_dir"]
+            print(f"  {result['row']:<5} seed {result['seed']}: {score:.1f}  ({where})", flush=True)
+
+    report = probe(args.file, args.out, profile=args.profile, seeds=seeds, rows=rows, workers=args.workers,
+                   device=args.device, on_result=show)
+    if args.json:
+        _print_json(report)
+    else:
+        print(format_probe(report))
+    return 0
+
+
+def _int_list(text: str, option: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ClarifyError(f"{option} takes comma-separated integers, got {text!r}") from None
 
 
 def cmd_data_render(args: argparse.Namespace) -> int:
@@ -407,7 +435,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="generate an offline dataset (HDF5): a noisy scripted expert, or SAC's replay buffer (LiRE's recipe)",
     )
     p.add_argument("task", help=f"one of: {', '.join(task_names())}")
-    p.add_argument("--source", choices=["scripted", "sac"], default="scripted", help="data source (default: scripted)")
+    p.add_argument(
+        "--source",
+        choices=["scripted", "coherent", "sac"],
+        default="scripted",
+        help="data source (default: scripted): scripted = the expert spoiled by zero-mean noise; coherent = the "
+        "unskilled agent acting on a wrong belief of where the objects are (docs/datasets.md); sac = SAC's buffer",
+    )
     p.add_argument(
         "--quality", type=float, default=None, help="LiRE-style quality q (default: the paper's for the task)"
     )
@@ -444,6 +478,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_data_info)
+
+    p = dsub.add_parser(
+        "probe",
+        help="how much the file's reward matters: policy success with the true reward, a constant reward and "
+        "behaviour cloning (the dataset's headroom, docs/datasets.md)",
+    )
+    p.add_argument("file", help="dataset file (.h5)")
+    p.add_argument(
+        "--profile", choices=list(PROFILES), default="long", help="run profile of each training (default: long)"
+    )
+    p.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
+    p.add_argument("--rows", default="true,zero,bc", help="which trainings: true, zero, bc (default: all three)")
+    p.add_argument("--workers", type=int, default=1, help="trainings run in parallel, one thread each (default: 1)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="device of the trainings")
+    p.add_argument("--out", default=None, help="directory of the probe's runs and probe.json (default: FILE.probe/)")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.set_defaults(func=cmd_data_probe)
 
     p = dsub.add_parser("render", help="render a stored segment to a PNG strip or a video (MP4/GIF)")
     p.add_argument("file")
@@ -534,8 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--source",
-        choices=["auto", "scripted", "sac"],
-        help="dataset source (auto: scripted for Metaworld, sac for DMControl)",
+        choices=["auto", "scripted", "coherent", "sac"],
+        help="dataset source (auto: scripted for Metaworld, sac for DMControl; coherent: docs/datasets.md)",
     )
     p.add_argument("--quality", type=float, help="dataset quality (default: the paper's per task)")
     p.add_argument("--episodes", type=int, help="episodes per scripted dataset (default: the quality's full size)")

@@ -32,6 +32,7 @@ from clarify.policy.base import PolicyLearner
 from clarify.policy.learners import IQLLearner
 from clarify.policy.oppo import OPPOLearner
 from clarify.reward.base import RewardModel
+from clarify.reward.constant import ConstantReward
 from clarify.reward.ensemble import RewardTrainer
 from clarify.reward.pt import PTRewardModel
 from clarify.seeds import Seeds
@@ -76,6 +77,10 @@ def ground_truth(x: Ingredients) -> RewardModel:
     return GroundTruthReward(x.teacher)
 
 
+def constant_reward(x: Ingredients) -> RewardModel:
+    return ConstantReward(x.view)
+
+
 # -- feedback protocols --------------------------------------------------------------------------
 def pairwise(default_selector: str) -> FeedbackFactory:
     """Rounds of M pairs chosen by a selector (``--selection.selector`` overrides the method's own)."""
@@ -96,6 +101,11 @@ def listwise(x: Ingredients) -> FeedbackProtocol:
 # -- policy learners -----------------------------------------------------------------------------
 def iql(x: Ingredients) -> PolicyLearner:
     return IQLLearner(x.view, x.config.iql, x.config.device, seed=x.seeds.int("policy"))
+
+
+def behaviour_cloning(x: Ingredients) -> PolicyLearner:
+    # IQL's actor loss with beta = 0 weighs every transition exp(0) = 1: plain behaviour cloning.
+    return IQLLearner(x.view, dataclasses.replace(x.config.iql, beta=0.0), x.config.device, seed=x.seeds.int("policy"))
 
 
 def oppo(x: Ingredients) -> PolicyLearner:
@@ -169,6 +179,20 @@ METHODS: dict[str, Method] = {
             reference="Mu et al., ICML 2025",
         ),
         Method("iql-gt", "IQL on the true reward (upper bound)", ground_truth, None, iql),
+        Method(
+            "iql-zero",
+            "IQL on a constant reward (LiRE's trivial-reward check: what the data give without a reward)",
+            constant_reward,
+            None,
+            iql,
+        ),
+        Method(
+            "bc",
+            "behaviour cloning: IQL's actor with uniform weights (beta = 0 whatever --iql.beta says), no reward",
+            constant_reward,
+            None,
+            behaviour_cloning,
+        ),
     ]
 }
 

@@ -1,0 +1,99 @@
+"""``clarify data probe``: the dataset's headroom from three trainings (true reward, constant reward, BC)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from clarify.cli import main
+from clarify.configs import resolve
+from clarify.data import save_dataset
+from clarify.data.segments import SegmentIndex
+from clarify.feedback.teacher import ScriptedTeacher
+from clarify.methods import Ingredients, build_parts, get_method
+from clarify.probe import PROBE_FILE, PROBE_REWARDS, meets_regime, probe
+from clarify.seeds import Seeds
+from conftest import synthetic_dataset
+
+
+@pytest.fixture(scope="module")
+def dataset_file(tmp_path_factory):
+    return save_dataset(synthetic_dataset(episodes=3, length=500, seed=2), tmp_path_factory.mktemp("d") / "d.h5")
+
+
+def parts_of(method: str, dataset, **overrides):
+    config = resolve("smoke", {"task": dataset.task, "method": method, **overrides})
+    view = dataset.view()
+    segments = SegmentIndex.of(view, config.segment_length)
+    teacher = ScriptedTeacher(dataset, segments, config.teacher, np.random.default_rng(0))
+    return build_parts(get_method(method), Ingredients(config, view, segments, teacher, Seeds(0)), 100)
+
+
+def test_constant_reward_ignores_the_dataset_reward():
+    dataset = synthetic_dataset(episodes=2, length=500)
+    rewards = parts_of("iql-zero", dataset).reward.relabel()
+    assert rewards.shape == (len(dataset.rewards),)
+    assert np.all(rewards == rewards[0])  # whatever the true reward, one value everywhere
+    assert parts_of("iql-zero", dataset).feedback is None  # asks nothing
+
+
+def test_bc_trains_iql_with_uniform_weights_whatever_beta_says():
+    dataset = synthetic_dataset(episodes=2, length=500)
+    assert parts_of("bc", dataset, iql={"beta": 3.0}).policy.config.beta == 0.0
+    assert parts_of("iql-zero", dataset, iql={"beta": 3.0}).policy.config.beta == 3.0
+
+
+@pytest.mark.parametrize(
+    ("true", "trivial", "metric", "expected"),
+    [
+        (78.0, 15.0, "success_rate", True),
+        (78.0, 26.0, "success_rate", True),  # above 25 but below a third of 78
+        (60.0, 25.0, "success_rate", True),
+        (59.0, 5.0, "success_rate", False),  # the true reward itself fails
+        (90.0, 31.0, "success_rate", False),  # cloning already gets a third of it
+        (600.0, 150.0, "episode_return", True),
+        (600.0, 250.0, "episode_return", False),
+    ],
+)
+def test_regime(true, trivial, metric, expected):
+    assert meets_regime(true, trivial, metric) is expected
+
+
+def test_probe_trains_each_row_and_writes_its_figures(dataset_file, tmp_path):
+    out = tmp_path / "probe"
+    seen = []
+    report = probe(dataset_file, out, profile="smoke", seeds=(0,), on_result=seen.append)
+    assert sorted(report["rows"]) == sorted(PROBE_REWARDS)
+    assert [r["row"] for r in seen] == list(PROBE_REWARDS)
+    for row, method in PROBE_REWARDS.items():
+        run = out / f"{row}-seed0"
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["method"] == method
+        assert report["rows"][row]["scores"] == [summary["policy"]["last5_mean"]]
+    on_disk = json.loads((out / PROBE_FILE).read_text())
+    assert on_disk["rows"].keys() == report["rows"].keys()
+    assert on_disk["headroom"] == pytest.approx(
+        report["rows"]["true"]["mean"] - max(report["rows"]["zero"]["mean"], report["rows"]["bc"]["mean"])
+    )
+    # A second probe reads the finished runs back: same figures, no new training.
+    assert probe(dataset_file, out, profile="smoke", seeds=(0,))["rows"] == report["rows"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--rows", "true,bogus"], "probe rows must be among true, zero, bc, got true,bogus"),
+        (["--seeds", "0,x"], "--seeds takes comma-separated integers, got '0,x'"),
+        (["--seeds", "1,1"], "probe seeds must be distinct"),
+        (["--seeds", "-1"], "seed"),
+        (["--workers", "0"], "workers must be >= 1, got 0"),
+    ],
+)
+def test_bad_probe_options_exit_2_and_write_nothing(dataset_file, tmp_path, capsys, argv, message):
+    out = tmp_path / "probe"
+    assert main(["data", "probe", str(dataset_file), "--profile", "smoke", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not out.exists()
