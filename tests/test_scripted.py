@@ -7,9 +7,12 @@ import pytest
 
 from clarify.data import load_dataset, save_dataset
 from clarify.data.scripted import (
+    COHERENT,
     SCHEDULE,
     TASK_CALIBRATION,
+    Behaviour,
     behaviour_at,
+    draw_habit,
     full_size_episodes,
     generate_scripted,
     plan_episodes,
@@ -190,3 +193,57 @@ def test_generate_to_file_holds_a_lock_and_checks_the_output_first(tmp_path, mon
     with pytest.raises(ClarifyError, match="seed"):
         scripted.generate_scripted_file(TASK, tmp_path / "new" / "d.h5", episodes=1, seed=2**32, progress=False)
     assert not (tmp_path / "new").exists()
+
+
+# -- the coherent source (issue 18: bad behaviour that imitation does not average away) --------
+def test_coherent_habits_follow_skill():
+    rng = np.random.default_rng(0)
+    skilled = Behaviour(random_only=False, offset_halfwidth=0, noise_std=0, random_share=0, skill=1.0)
+    assert all(draw_habit(skilled, 3, rng) is None for _ in range(50))
+    unskilled = Behaviour(random_only=False, offset_halfwidth=0, noise_std=0, random_share=0, skill=0.0)
+    habits = [draw_habit(unskilled, 3, rng) for _ in range(1000)]
+    assert all(h is not None and h.decoy_variation != 3 for h in habits)
+    assert {h.decoy_variation for h in habits} == set(range(50)) - {3}
+    weights = np.array([h.belief_weight for h in habits])
+    assert weights.min() >= COHERENT.belief_low and weights.max() <= COHERENT.belief_high
+    stalled = np.array([np.isfinite(h.stall_level) for h in habits])
+    assert 0.15 < stalled.mean() < 0.45  # COHERENT.stall_share = 0.3
+    warmup = Behaviour(random_only=True, offset_halfwidth=0, noise_std=0, random_share=0, skill=0.0)
+    assert draw_habit(warmup, 3, rng) is None  # the random warm-up holds no belief at all
+
+
+def test_an_unskilled_coherent_episode_works_at_the_decoy(monkeypatch):
+    """With the decoy as its whole belief, the expert turns the decoy's dial: the hand ends near it."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from clarify.data import scripted
+
+    monkeypatch.setattr(scripted, "COHERENT", scripted.CoherentSchedule(belief_low=1.0, stall_share=0.0))
+    monkeypatch.setattr(scripted, "behaviour_at", lambda progress, task: Behaviour(False, 0.0, 0.0, 0.0, skill=0.0))
+    spec = TASKS[TASK]
+    env = make_env(TASK, 0)
+    decoys = np.stack([env.reset(options={"variation": v})[0] for v in range(50)]).astype(np.float64)
+    plan = scripted.EpisodePlan(run=0, index=0, progress=50_000.0)
+    episode = scripted.rollout_episode(env, ENV_POLICY_MAP[spec.env_id](), spec, plan, 0, decoys)
+    clean = scripted.rollout_episode(env, ENV_POLICY_MAP[spec.env_id](), spec, plan, 0, None)  # same variation
+    true_dial = episode["observations"][0, 4:6]
+    np.testing.assert_array_equal(true_dial, clean["observations"][0, 4:6])
+    assert clean["success"].any() and not episode["success"].any()
+    # The clean expert's hand ends at the dial; the deluded one's near another variation's dial instead.
+    gap = np.linalg.norm(episode["next_observations"][-1, :2] - clean["next_observations"][-1, :2])
+    nearest_decoy = np.linalg.norm(decoys[:, 4:6] - episode["next_observations"][-1, :2], axis=1).min()
+    assert gap > 0.05 and nearest_decoy < gap
+
+
+def test_coherent_source_is_deterministic_and_labelled():
+    one = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="coherent")
+    two = generate_scripted(TASK, episodes=3, seed=5, workers=2, progress=False, source="coherent")
+    assert_same_arrays(one, two)
+    assert one.source == "coherent"
+    plain = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False)
+    assert not np.array_equal(one.actions, plain.actions)
+
+
+def test_unknown_source_is_refused():
+    with pytest.raises(ClarifyError, match="source must be one of scripted, coherent, got 'noisy'"):
+        generate_scripted(TASK, episodes=1, seed=0, workers=1, progress=False, source="noisy")

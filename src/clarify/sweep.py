@@ -237,6 +237,10 @@ def _asks_queries(method: str) -> bool:
     return getattr(spec, "feedback", getattr(spec, "selector", None)) is not None
 
 
+SCRIPTED_SOURCES = ("scripted", "coherent")
+"""The Metaworld sources of ``clarify.data.scripted`` (its ``SOURCES``; named here without importing it)."""
+
+
 def _default_source(task: str) -> str:
     from clarify.tasks import get_task
 
@@ -267,7 +271,7 @@ def expand(blocks: Iterable[Block]) -> list[Cell]:
             spec = get_task(task)
             source = _default_source(spec.name) if block.source == "auto" else block.source
             data = DataSpec(spec.name, source, spec.paper_quality if block.quality is None else float(block.quality),
-                            block.data_seed, block.episodes if source == "scripted" else None,
+                            block.data_seed, block.episodes if source in SCRIPTED_SOURCES else None,
                             block.steps if source == "sac" else None)
             for method in block.methods:
                 queries = _asks_queries(method)
@@ -407,8 +411,8 @@ def build_grid(
         axes["profiles"] = parse_list(profile, "--profile")
     settings = dict(parse_set(text) for text in sets)
     if source is not None:
-        if source not in ("auto", "scripted", "sac"):
-            raise ClarifyError(f"--source must be auto, scripted or sac, got {source!r}")
+        if source not in ("auto", *SCRIPTED_SOURCES, "sac"):
+            raise ClarifyError(f"--source must be auto, {', '.join(SCRIPTED_SOURCES)} or sac, got {source!r}")
         axes["source"] = source
     if quality is not None:
         if not (math.isfinite(quality) and quality > 0):
@@ -511,11 +515,11 @@ def check_source(data: DataSpec) -> None:
     from clarify.tasks import get_task
 
     spec = get_task(data.task)
-    if data.source == "scripted" and spec.suite != "metaworld":
-        raise ClarifyError(f"task {spec.name}: the scripted source covers Metaworld tasks only; use --source sac")
+    if data.source in SCRIPTED_SOURCES and spec.suite != "metaworld":
+        raise ClarifyError(f"task {spec.name}: the {data.source} source covers Metaworld tasks only; use --source sac")
     if data.source == "sac" and _sac_generator() is None:
         raise ClarifyError(f"task {spec.name} needs SAC replay-buffer data, and the SAC generator is not available yet")
-    if data.source not in ("scripted", "sac"):
+    if data.source not in (*SCRIPTED_SOURCES, "sac"):
         raise ClarifyError(f"unknown data source {data.source!r}")
 
 
@@ -675,11 +679,11 @@ def ensure_dataset(data: dict, path: str) -> dict:
         from clarify.data.io import save_dataset
 
         spec = DataSpec(**data)
-        if spec.source == "scripted":
+        if spec.source in SCRIPTED_SOURCES:
             from clarify.data.scripted import generate_scripted
 
             dataset = generate_scripted(spec.task, quality=spec.quality, episodes=spec.episodes, seed=spec.seed,
-                                        workers=1, progress=False)
+                                        workers=1, progress=False, source=spec.source)
         else:
             generate = _sac_generator()
             if generate is None:

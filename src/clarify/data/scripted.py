@@ -1,5 +1,9 @@
 """Metaworld datasets from the scripted expert, shaped like the replay buffer of a learning SAC agent.
 
+Two sources share this module (``SOURCES``): ``scripted`` spoils the expert with zero-mean noise,
+``coherent`` gives the unskilled agent coherent bad behaviour (below); both follow the same
+learning curve over the same notional runs.
+
 LiRE's datasets (NOTES.md) are the first ``quality x 100,000`` steps of each of three 1M-step SAC
 runs, concatenated: 5,000 uniformly random warm-up steps, then an agent that gets better episode by
 episode. This module imitates that without training SAC. A *notional* run is described by its
@@ -12,6 +16,18 @@ in three ways that fade as skill grows:
   (NOTES.md: even sigma = 1.0 leaves 30-100 % success);
 - per-step Gaussian action noise (the policy's entropy);
 - a per-step share of uniformly random actions.
+
+Zero-mean spoilers leave the expert's action as the mean action in every state, so behaviour
+cloning recovers the expert and the reward hardly matters (issue 18). The ``coherent`` source
+models what an early SAC agent does instead: it has not yet learnt to read where the objects are,
+so it acts on a wrong belief. Each episode completes the task with probability ``skill`` (the
+spoiled expert, as above); otherwise the expert is shown the object and goal positions of another
+task variation (a *decoy*), blended with the true ones by a per-episode belief weight, and so
+reaches, grasps and pushes coherently at the wrong place. Some of these episodes also stall once
+their per-step true reward reaches a plateau level (the hand then holds still, keeping its grip).
+Averaged over episodes, the decoys sit at the typical object placement, not at this episode's:
+a policy that imitates the data goes there, while the true reward still tells the completing
+transitions apart.
 
 Episodes run from poor to good within each notional run, as in a replay buffer. ``quality`` sets
 how far into the run the dataset reaches, so a higher quality holds more skilled episodes.
@@ -73,7 +89,42 @@ class TaskCalibration:
     """Multiplies the offset: tasks that forgive small offsets need larger ones to fail."""
 
 
+@dataclass(frozen=True)
+class CoherentSchedule:
+    """The ``coherent`` source's failures (shared by all tasks; docs/datasets.md)."""
+
+    belief_low: float = 0.5
+    """Lowest weight of the decoy in an unskilled episode's belief of the positions (1 = the decoy alone)."""
+    belief_high: float = 1.0
+    stall_share: float = 0.3
+    """Share of unskilled episodes that also stall at a reward plateau."""
+    stall_low: float = 0.1
+    """Plateau levels are drawn uniformly between these shares of Metaworld's maximal per-step reward (10)."""
+    stall_high: float = 0.6
+    hold_noise_std: float = 0.3
+    """Gaussian jitter of a stalled hand's motion (the gripper action is kept)."""
+
+
+POSITION_SLOTS = np.r_[4:7, 11:14, 36:39]
+"""Metaworld v3 observation entries the experts read object and goal positions from: the first and
+second object's position (4:7, 11:14) and the goal (36:39)."""
+
+
+@dataclass(frozen=True)
+class Habit:
+    """How one unskilled episode of the ``coherent`` source goes wrong."""
+
+    decoy_variation: int
+    belief_weight: float
+    stall_level: float
+    """Per-step true reward at which the hand stops (inf: it never stalls)."""
+
+
 SCHEDULE = Schedule()
+COHERENT = CoherentSchedule()
+METAWORLD_MAX_REWARD = 10.0
+SOURCES = ("scripted", "coherent")
+"""Metaworld sources of this module: the expert spoiled by zero-mean noise, or by coherent failures."""
 
 TASK_CALIBRATION: dict[str, TaskCalibration] = {
     # paper quality in the comment; s_half is in env steps of the notional 1M-step run.
@@ -106,6 +157,8 @@ class Behaviour:
     offset_halfwidth: float
     noise_std: float
     random_share: float
+    skill: float = 1.0
+    """The agent's skill; the ``coherent`` source completes the task with this probability."""
 
 
 def skill_at(progress: float, calibration: TaskCalibration, schedule: Schedule = SCHEDULE) -> float:
@@ -125,7 +178,22 @@ def behaviour_at(progress: float, task: str, schedule: Schedule = SCHEDULE) -> B
         noise_std=s.noise_std_at_full_skill + (s.noise_std_at_zero_skill - s.noise_std_at_full_skill) * unskill,
         random_share=s.random_share_at_full_skill
         + (s.random_share_at_zero_skill - s.random_share_at_full_skill) * unskill,
+        skill=1.0 - unskill,
     )
+
+
+def draw_habit(
+    behaviour: Behaviour, variation: int, rng: np.random.Generator, schedule: CoherentSchedule = COHERENT
+) -> Habit | None:
+    """None if the episode's agent has the skill this time, else its wrong belief (and maybe a stall)."""
+    completes = rng.random() < behaviour.skill
+    decoy = (variation + 1 + int(rng.integers(N_VARIATIONS - 1))) % N_VARIATIONS  # any variation but this one
+    weight = rng.uniform(schedule.belief_low, schedule.belief_high)
+    stalls = rng.random() < schedule.stall_share
+    level = METAWORLD_MAX_REWARD * rng.uniform(schedule.stall_low, schedule.stall_high)
+    if completes or behaviour.random_only:
+        return None
+    return Habit(decoy, float(weight), level if stalls else float("inf"))
 
 
 def full_size_episodes(quality: float, horizon: int) -> int:
@@ -156,8 +224,13 @@ def episode_rng(seed: int, plan: EpisodePlan) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(plan.run, plan.index)))
 
 
-def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -> dict[str, np.ndarray]:
-    """Run one episode of the spoiled expert and return its per-step arrays."""
+def rollout_episode(
+    env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int, decoys: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """Run one episode of the spoiled expert and return its per-step arrays.
+
+    ``decoys``: the ``coherent`` source's first observation of every task variation (None: the
+    ``scripted`` source)."""
     rng = episode_rng(seed, plan)
     horizon, act_dim = spec.horizon, spec.act_dim
     behaviour = behaviour_at(plan.progress, spec.name)
@@ -167,6 +240,11 @@ def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -
     offset = behaviour.offset_halfwidth * rng.uniform(-1.0, 1.0, act_dim)
     gaussian = behaviour.noise_std * rng.standard_normal((horizon, act_dim))
     take_random = behaviour.random_only | (rng.random(horizon) < behaviour.random_share)
+    # The coherent source's draws come after the scripted source's, so scripted files stay as they were.
+    habit = draw_habit(behaviour, variation, rng) if decoys is not None else None
+    hold_jitter = COHERENT.hold_noise_std * rng.standard_normal((horizon, act_dim)) if decoys is not None else None
+    stall_level = habit.stall_level if habit is not None else float("inf")
+    holding, grip = False, 0.0
 
     obs, _ = env.reset(options={"variation": variation})
     qpos0, qvel0 = env.physics_state()
@@ -184,15 +262,28 @@ def rollout_episode(env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int) -
         out["observations"][t] = obs
         if take_random[t]:
             action = uniform_actions[t]
+        elif holding:
+            assert hold_jitter is not None
+            action = hold_jitter[t].copy()
+            action[-1] = grip  # the hand stays put and keeps its grip
         else:
-            expert_action = np.clip(expert.get_action(obs.astype(np.float64)), -1.0, 1.0)
+            believed = obs.astype(np.float64)
+            if habit is not None:
+                assert decoys is not None
+                w = habit.belief_weight
+                believed[POSITION_SLOTS] = w * decoys[habit.decoy_variation, POSITION_SLOTS] + (1 - w) * believed[
+                    POSITION_SLOTS
+                ]
+            expert_action = np.clip(expert.get_action(believed), -1.0, 1.0)
             action = expert_action + offset + gaussian[t]
+            grip = float(expert_action[-1])
         action = np.clip(action, -1.0, 1.0).astype(np.float32)
         obs, reward, _, truncated, info = env.step(action)
         out["next_observations"][t] = obs  # the env's true s', also after the last step
         out["actions"][t] = action
         out["rewards"][t] = reward
         out["success"][t] = info["success"]
+        holding = holding or reward >= stall_level
         if truncated and t < horizon - 1:
             raise RuntimeError(f"{spec.name}: episode truncated after {t + 1} of {horizon} steps")
     out["variation"] = np.full(horizon, variation, np.int16)
@@ -204,13 +295,16 @@ def _ignore_expert_warnings() -> None:
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
 
 
-def _make_roller(task: str, seed: int):
+def _make_roller(task: str, seed: int, source: str):
     """A function plan -> episode arrays, owning one env and one expert."""
     from metaworld.policies import ENV_POLICY_MAP
 
     spec = get_task(task)
     env, expert = make_env(spec, seed), ENV_POLICY_MAP[spec.env_id]()  # type: ignore[abstract]
-    return lambda plan: rollout_episode(env, expert, spec, plan, seed)
+    decoys = None
+    if source == "coherent":  # every variation's first observation: where its objects and goal are
+        decoys = np.stack([env.reset(options={"variation": v})[0] for v in range(N_VARIATIONS)]).astype(np.float64)
+    return lambda plan: rollout_episode(env, expert, spec, plan, seed, decoys)
 
 
 _worker_roller = None
@@ -218,11 +312,11 @@ _worker_roller = None
 _worker_setup_error: str | None = None
 
 
-def _init_worker(task: str, seed: int) -> None:
+def _init_worker(task: str, seed: int, source: str) -> None:
     global _worker_roller, _worker_setup_error
     try:
         _ignore_expert_warnings()
-        _worker_roller = _make_roller(task, seed)
+        _worker_roller = _make_roller(task, seed, source)
     except Exception as exc:  # noqa: BLE001  # raising here would make the pool re-spawn the worker forever
         _worker_setup_error = f"{type(exc).__name__}: {exc}"
 
@@ -233,9 +327,13 @@ def _rollout_in_worker(plan: EpisodePlan) -> dict[str, np.ndarray]:
     return _worker_roller(plan)
 
 
-def _check_arguments(spec: TaskSpec, quality: float, episodes: int | None, seed: int, workers: int) -> None:
+def _check_arguments(
+    spec: TaskSpec, quality: float, episodes: int | None, seed: int, workers: int, source: str = "scripted"
+) -> None:
+    if source not in SOURCES:
+        raise ClarifyError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
     if spec.suite != "metaworld":
-        raise ClarifyError(f"task {spec.name}: the scripted source covers Metaworld tasks only; use --source sac")
+        raise ClarifyError(f"task {spec.name}: the {source} source covers Metaworld tasks only; use --source sac")
     max_quality = RUN_STEPS / STEPS_PER_QUALITY
     if not (np.isfinite(quality) and 0 < quality <= max_quality):
         raise ClarifyError(f"quality must be in (0, {max_quality:g}] (a run has {RUN_STEPS:,} steps), got {quality}")
@@ -253,8 +351,9 @@ def generate_scripted(
     seed: int = 0,
     workers: int = 2,
     progress: bool = True,
+    source: str = "scripted",
 ) -> OfflineDataset:
-    """Roll out the spoiled scripted expert for ``task`` (Metaworld only).
+    """Roll out the spoiled scripted expert for ``task`` (Metaworld only); ``source`` is one of ``SOURCES``.
 
     ``quality`` defaults to the task's paper quality; ``episodes`` defaults to the full size,
     3 x quality x 100,000 / 500 episodes. The result depends on ``seed`` only, not on ``workers``.
@@ -263,7 +362,7 @@ def generate_scripted(
     """
     spec = get_task(task)
     quality = spec.paper_quality if quality is None else float(quality)
-    _check_arguments(spec, quality, episodes, seed, workers)
+    _check_arguments(spec, quality, episodes, seed, workers, source)
     plans = plan_episodes(quality, spec.horizon, episodes)
 
     horizon = spec.horizon
@@ -272,15 +371,17 @@ def generate_scripted(
         if workers == 1:
             stack.enter_context(warnings.catch_warnings())  # restores the caller's filters afterwards
             _ignore_expert_warnings()
-            rollouts: Iterable[dict[str, np.ndarray]] = map(_make_roller(spec.name, seed), plans)
+            rollouts: Iterable[dict[str, np.ndarray]] = map(_make_roller(spec.name, seed, source), plans)
         else:
             # forkserver, not fork: MuJoCo/EGL state must not be inherited from the parent.
             context = multiprocessing.get_context("forkserver")
             pool = stack.enter_context(
-                context.Pool(min(workers, len(plans)), initializer=_init_worker, initargs=(spec.name, seed))
+                context.Pool(min(workers, len(plans)), initializer=_init_worker, initargs=(spec.name, seed, source))
             )
             rollouts = pool.imap(_rollout_in_worker, plans)
-        bar = tqdm(rollouts, total=len(plans), desc=f"{spec.name} q={quality:g}", unit="ep", disable=not progress)
+        bar = tqdm(
+            rollouts, total=len(plans), desc=f"{spec.name} {source} q={quality:g}", unit="ep", disable=not progress
+        )
         for i, episode in enumerate(bar):
             if not arrays:  # allocate once: full-size datasets run to gigabytes, so never concatenate
                 arrays = {key: np.empty((len(plans) * horizon,) + v.shape[1:], v.dtype) for key, v in episode.items()}
@@ -298,7 +399,7 @@ def generate_scripted(
         terminals=np.zeros_like(timeouts),
         timeouts=timeouts,
         success=arrays["success"],
-        source="scripted",
+        source=source,
         quality=quality,
         seed=int(seed),
         qpos=arrays["qpos"],
@@ -315,6 +416,7 @@ def generate_scripted_file(
     seed: int = 0,
     workers: int = 2,
     progress: bool = True,
+    source: str = "scripted",
 ) -> OfflineDataset:
     """``generate_scripted`` into the dataset file ``out``: arguments and the output location are
     checked before any episode runs, and ``<out>.lock`` is held while generating and saving, so a
@@ -322,9 +424,9 @@ def generate_scripted_file(
     from clarify.data.io import check_writable, save_dataset
 
     spec = get_task(task)
-    _check_arguments(spec, spec.paper_quality if quality is None else float(quality), episodes, seed, workers)
+    _check_arguments(spec, spec.paper_quality if quality is None else float(quality), episodes, seed, workers, source)
     out = check_writable(out)
     with RunLock(out, directory=False):
-        dataset = generate_scripted(spec.name, quality, episodes, seed, workers, progress)
+        dataset = generate_scripted(spec.name, quality, episodes, seed, workers, progress, source)
         save_dataset(dataset, out)
     return dataset
