@@ -67,12 +67,13 @@ def test_table1_on_a_plain_tree_of_run_directories(tmp_path):
     (results / "a" / "mr-0" / "checkpoints" / "junk").mkdir(parents=True)  # not searched: inside a run
     report = write_report(results, paper=True)
     table = report.tables[0].markdown()
-    assert row(table, "mr")[0].startswith("20.00 ± 8.16 (paper 14.46 ± 5.27)")
-    assert "| - | iql-gt | 90.00 ± 0.00 (paper 76.50 ± 1.73) | missing (paper 72.00 ± 2.35) |" in table  # unranked
+    # mean ± population std [95 % t-interval: 20 ± t(0.975, 2) * 10 / sqrt(3)]; below the best (80 ± 8.16) beyond noise
+    assert row(table, "mr")[0].startswith("20.00 ± 8.16 [-4.84, 44.84] ↓ (paper 14.46 ± 5.27)")
+    assert "| - | iql-gt | 90.00 ± 0.00 [90.00, 90.00] (paper 76.50 ± 1.73) | missing (paper 72.00 ± 2.35) |" in table
     assert "| 0.7 |" not in table
-    assert row(table, "oprl")[0].startswith("_50.00 ± 8.16_")  # second best
-    assert row(table, "clarify")[0].startswith("**80.00 ± 8.16**")  # best
-    assert row(table, "clarify")[1].startswith("**5.00 ± 0.00 (2/3 seeds)**")
+    assert row(table, "oprl")[0].startswith("_50.00 ± 8.16 [25.16, 74.84]_ ↓")  # second best, resolved: p = 0.02
+    assert row(table, "clarify")[0].startswith("**80.00 ± 8.16 [55.16, 104.84]**")  # best
+    assert row(table, "clarify")[1].startswith("**5.00 ± 0.00 [5.00, 5.00] (2/3 seeds)**")
     assert row(table, "oprl")[1].startswith("missing")
     assert "0.00" not in row(table, "oprl")[1]
     with open(results / "report" / "table1.csv") as f:
@@ -97,10 +98,10 @@ def test_sweep_cells_missing_failed_and_unfinished_are_shown_as_such(tmp_path, c
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "tables")]) == 0
     out = capsys.readouterr().out
     table1 = out.split("### Table 3")[0]
-    assert row(table1, "mr") == ["_50.00 ± 10.00_", "failed (1/2)"]
+    assert row(table1, "mr") == ["_50.00 ± 10.00 [-77.06, 177.06]_", "failed (1/2)"]
     assert row(table1, "clarify") == ["**70.00 (1/2 seeds; 1 failed)**", "missing"]
     table3 = out.split("### Table 3")[1].split("###")[0]
-    assert row(table3, "mr")[0] == "_50.0% ± 10.0%_" and row(table3, "clarify")[0] == "**80.0% (1/2 seeds; 1 failed)**"
+    assert row(table3, "mr")[0] == "_50.0% ± 10.0% [-77.1, 177.1]_" and row(table3, "clarify")[0] == "**80.0% (1/2 seeds; 1 failed)**"
     assert "| finished | 3 |" in out and "| failed | 2 |" in out and "| missing | 2 |" in out
     assert "| unfinished | 1 |" in out and "boom: dataset is broken" in out
     assert (tmp_path / "tables" / "table1.md").is_file() and not (tmp_path / "report").exists()

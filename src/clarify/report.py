@@ -463,6 +463,17 @@ class CellStats:
     def std(self) -> float | None:
         return float(np.std(self.values)) if self.values else None
 
+    def interval(self, level: float = 0.95) -> tuple[float, float] | None:
+        """Student-t confidence interval of the mean over seeds (None below two seeds)."""
+        from scipy.stats import t as student_t
+
+        n = len(self.values)
+        if n < 2:
+            return None
+        half = float(student_t.ppf(0.5 + level / 2, n - 1)) * float(np.std(self.values, ddof=1)) / np.sqrt(n)
+        mean = float(np.mean(self.values))
+        return mean - half, mean + half
+
     @property
     def status(self) -> str:
         if self.values:
@@ -471,7 +482,7 @@ class CellStats:
             return "failed"
         return "unfinished" if self.unfinished else "missing"
 
-    def text(self, digits: int, asked: int, suffix: str = "") -> str:
+    def text(self, digits: int, asked: int, suffix: str = "", interval: bool = False) -> str:
         if not self.values:
             if self.no_value:
                 return f"n/a ({self.no_value} finished without a value)"
@@ -483,6 +494,9 @@ class CellStats:
         body = f"{self.mean:.{digits}f}{suffix}"
         if len(self.values) > 1:
             body += f" ± {self.std:.{digits}f}{suffix}"
+            bounds = self.interval() if interval else None
+            if bounds is not None:
+                body += f" [{bounds[0]:.{digits}f}, {bounds[1]:.{digits}f}]"
         return body
 
     def note(self, asked: int) -> str:
@@ -569,6 +583,31 @@ def _mark(texts: dict[Any, str], means: dict[Any, float]) -> dict[Any, str]:
     return out
 
 
+RESOLVED_P = 0.05
+"""A difference from the column's best counts as resolved by the seeds below this Welch's t p-value."""
+
+
+def resolved_from_best(values: dict[Any, list[float]]) -> set[Any]:
+    """The rows whose mean differs from the best row's by Welch's t-test at ``RESOLVED_P`` (both >= 2 seeds)."""
+    from scipy.stats import ttest_ind
+
+    means = {k: float(np.mean(v)) for k, v in values.items() if v}
+    if len(means) < 2:
+        return set()
+    best = max(means, key=lambda k: means[k])
+    out = set()
+    for row, mine in values.items():
+        if row == best or len(mine) < 2 or len(values[best]) < 2:
+            continue
+        if np.std(mine) == 0 and np.std(values[best]) == 0:
+            resolved = means[row] != means[best]  # no spread at all: any gap is resolved
+        else:
+            resolved = float(ttest_ind(values[best], mine, equal_var=False).pvalue) < RESOLVED_P
+        if resolved:
+            out.add(row)
+    return out
+
+
 def _table_budget(records: list[RunRecord], task: str) -> int | None:
     """The budget Table 1 shows for a task: the paper's when runs have it, else the most common one."""
     budgets = [r.budget for r in records if r.task == task]
@@ -610,7 +649,7 @@ def _grid_table(
         for mv in row_keys:
             for t in tasks:
                 stats = cells[(mv, t)]
-                text = stats.text(digits, asked, suffix) + stats.note(asked)
+                text = stats.text(digits, asked, suffix, interval=True) + stats.note(asked)
                 texts[(mv, t)] = text
                 reference = paper_value(skip, mv[0], t) if paper and not mv[1] else None
                 csv_rows.append({"table": name, "block": "-" if skip is None else skip, "row": _row_label(*mv),
@@ -622,8 +661,9 @@ def _grid_table(
         for t in tasks:
             means = {mv: m for mv in row_keys if (m := cells[(mv, t)].mean) is not None}
             marked = _mark({mv: texts[(mv, t)] for mv in means}, means) if skip is not None else {}
+            resolved = resolved_from_best({mv: cells[(mv, t)].values for mv in means}) if skip is not None else set()
             for mv in means:
-                texts[(mv, t)] = marked.get(mv, texts[(mv, t)])
+                texts[(mv, t)] = marked.get(mv, texts[(mv, t)]) + (" ↓" if mv in resolved else "")
         for mv in row_keys:
             row = ["-" if skip is None else f"{skip:g}", _row_label(*mv)]
             for t in tasks:
@@ -635,7 +675,8 @@ def _grid_table(
                     text += f" (paper {mean:.2f}{suffix}{spread})"
                 row.append(text)
             rows.append(row)
-    notes = ["Mean ± std over seeds (population std); **best**, _second best_ per column and skip rate."]
+    notes = ["Mean ± std over seeds (population std) [95 % t-interval of the mean]; **best**, _second best_ per "
+             f"column and skip rate; ↓: below the best by more than the seeds' noise (Welch's t, p < {RESOLVED_P:g})."]
     off = [f"{t} {b} (paper {_paper_budget(t)})" for t, b in budgets.items() if b is not None and b != _paper_budget(t)]
     if off:
         notes.append("Feedback budgets: " + ", ".join(off) + ".")
