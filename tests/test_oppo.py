@@ -79,23 +79,23 @@ def test_policy_conditions_on_z():
     observations = np.asarray(learner._states[:2].numpy() * learner.state_std + learner.state_mean)
 
     def play(z):
-        return OPPOPolicy(learner.policy, z, learner.state_mean, learner.state_std, 6, 40, 1000).act(observations)
+        policy = OPPOPolicy(learner.policy, z, learner.state_mean, learner.state_std, 6, 1000)
+        return policy.act(observations, np.arange(2), np.ones(2, bool))
 
     assert not np.allclose(play(torch.zeros(4)), play(torch.full((4,), 2.0)))
 
 
-def test_evaluation_context_matches_training_and_restarts_at_the_horizon():
+def test_evaluation_context_matches_training_and_restarts_at_an_episode_start():
     data, _, learner = _learner()
     learner.policy.eval()
     horizon, k = 40, 6
-    policy = OPPOPolicy(
-        learner.policy, learner.z_star.detach(), learner.state_mean, learner.state_std, k, horizon, 1000
-    )
+    policy = OPPOPolicy(learner.policy, learner.z_star.detach(), learner.state_mean, learner.state_std, k, 1000)
     # Two envs replay episodes 0 and 1 of the dataset in lockstep, taking the dataset's actions as context.
     episodes = [data.observations[:horizon], data.observations[horizon : 2 * horizon]]
+    envs = np.arange(2)
     played = []
     for t in range(horizon):
-        played.append(policy.act(np.stack([episodes[0][t], episodes[1][t]])))
+        played.append(policy.act(np.stack([episodes[0][t], episodes[1][t]]), envs, np.full(2, t == 0)))
         policy._actions[:, min(t, k - 1)] = torch.as_tensor(np.stack([data.actions[t], data.actions[horizon + t]]))
     for t in [0, 3, 5, 6, 20, 39]:
         for row in range(2):
@@ -104,15 +104,17 @@ def test_evaluation_context_matches_training_and_restarts_at_the_horizon():
             with torch.no_grad():
                 expected = learner.policy(learner.z_star.detach(), states, actions, timesteps)[0, -1]
             np.testing.assert_allclose(played[t][row], expected.numpy(), atol=1e-5)
-    # After `horizon` steps every row starts a new episode: the first action repeats exactly.
-    again = policy.act(np.stack([episodes[0][0], episodes[1][0]]))
+    # An episode start forgets the context: the first action repeats exactly.
+    again = policy.act(np.stack([episodes[0][0], episodes[1][0]]), envs, np.ones(2, bool))
     np.testing.assert_allclose(again, played[0], atol=1e-6)
+    # Without the start flag the env goes on with its context (step 40 of the episode).
+    assert not np.allclose(policy.act(episodes[0][:1], envs[:1], np.zeros(1, bool)), played[0][:1], atol=1e-3)
 
 
 def test_env_ids_and_episode_starts_keep_each_env_its_own_context():
     _, _, learner = _learner()
     make = lambda: OPPOPolicy(  # noqa: E731
-        learner.policy, learner.z_star.detach(), learner.state_mean, learner.state_std, 6, 40, 1000
+        learner.policy, learner.z_star.detach(), learner.state_mean, learner.state_std, 6, 1000
     )
     rng = np.random.default_rng(4)
     episode_a, episode_b, episode_c = (rng.normal(size=(9, 5)).astype(np.float32) for _ in range(3))
@@ -120,7 +122,7 @@ def test_env_ids_and_episode_starts_keep_each_env_its_own_context():
     shared = make()
     out_a, out_c = [], []
     for t in range(4):
-        actions = shared.act(np.stack([episode_a[t], episode_b[t]]), env_ids=np.array([0, 1]))
+        actions = shared.act(np.stack([episode_a[t], episode_b[t]]), np.array([0, 1]), np.full(2, t == 0))
         out_a.append(actions[0])
     for t in range(7):
         batch = [episode_c[t]] + ([episode_a[4 + t]] if t < 5 else [])
@@ -131,18 +133,102 @@ def test_env_ids_and_episode_starts_keep_each_env_its_own_context():
         out_c.append(actions[0])
         if t < 5:
             out_a.append(actions[1])
-    alone_a, alone_c = make(), make()
-    np.testing.assert_allclose(np.stack(out_a), np.concatenate([alone_a.act(o[None]) for o in episode_a]), atol=1e-6)
-    np.testing.assert_allclose(
-        np.stack(out_c), np.concatenate([alone_c.act(o[None]) for o in episode_c[:7]]), atol=1e-6
-    )
+
+    def alone(episode):
+        policy = make()
+        return np.concatenate([policy.act(o[None], np.zeros(1), np.array([t == 0])) for t, o in enumerate(episode)])
+
+    np.testing.assert_allclose(np.stack(out_a), alone(episode_a), atol=1e-6)
+    np.testing.assert_allclose(np.stack(out_c), alone(episode_c[:7]), atol=1e-6)
+    with pytest.raises(ClarifyError, match="env 2 acts before its episode started"):
+        shared.act(episode_a[:1], np.array([2]), np.zeros(1, bool))
+    with pytest.raises(ClarifyError, match="env_ids must be distinct"):
+        shared.act(episode_a[:2], np.array([1, 1]), np.zeros(2, bool))
+
+
+class _CountingEnv:
+    """An env whose observation says which episode it plays and at which step: ``[episode, t, 0, 0, 0]``.
+
+    Episode ``j`` (found from its reset seed) succeeds at step ``succeed_at[j]`` (never if 0) and is
+    truncated after ``horizon`` steps; actions do not matter. ``finished`` once success or truncation
+    is reported, until the next reset.
+    """
+
+    def __init__(self, seeds, succeed_at, horizon):
+        self.seeds, self.succeed_at, self.horizon = list(seeds), succeed_at, horizon
+        self.episode, self.t, self.finished = -1, 0, True
+
+    def _obs(self):
+        return np.array([self.episode, self.t, 0, 0, 0], np.float32)
+
+    def reset(self, seed):
+        self.episode, self.t, self.finished = self.seeds.index(seed), 0, False
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        success = self.t == self.succeed_at[self.episode]
+        truncated = self.t >= self.horizon
+        self.finished = success or truncated
+        return self._obs(), 0.0, False, truncated, {"success": success}
+
+    def close(self):
+        pass
+
+
+def test_evaluator_gives_each_env_the_context_of_its_own_episode(monkeypatch):
+    """Through ``PolicyEvaluator``: episodes stopped at an early success start the env's next episode,
+    envs with no episode left drop out (the batch shrinks), and every row's context is exactly the
+    states and timesteps of its own episode's last K steps."""
+    import dataclasses
+
+    import clarify.policy.evaluate as evaluate_module
+    from clarify.tasks import get_task
+
+    horizon, k, episodes, seed = 14, 6, 7, 3
+    succeed_at = [3, 0, 9, 1, 0, 5, 2]  # episode j succeeds at this step (0: never, runs `horizon` steps)
+    seeds = evaluate_module.episode_seeds(seed, episodes)
+    envs = []
+
+    def make_env(spec, env_seed, goals):
+        envs.append(_CountingEnv(seeds, succeed_at, horizon))
+        return envs[-1]
+
+    monkeypatch.setattr(evaluate_module, "make_env", make_env)
+    spec = dataclasses.replace(get_task("dial-turn"), obs_dim=5, act_dim=2, horizon=horizon)
+    _, _, learner = _learner()
+    policy = learner.current_policy()
+    mean, std = np.asarray(policy.state_mean), np.asarray(policy.state_std)
+    seen = []  # per policy call: [(episode, t)] of each row, and the context the network was given
+
+    def record(module, args):
+        _, states, _, timesteps = args
+        playing = [(env.episode, env.t) for env in envs if not env.finished]
+        seen.append((playing, states.clone().numpy(), timesteps.clone().numpy()))
+
+    learner.policy.register_forward_pre_hook(record)
+    with evaluate_module.PolicyEvaluator(spec, episodes, seed=seed, num_envs=3, stop_on_success=True) as evaluator:
+        result = evaluator.run(policy)
+    assert result["lengths"] == [s or horizon for s in succeed_at]
+    assert len({len(playing) for playing, _, _ in seen}) == 3  # the batch shrank from 3 envs to 1
+    assert sum(len(playing) for playing, _, _ in seen) == sum(result["lengths"])
+    for playing, states, timesteps in seen:
+        assert len(states) == len(playing)
+        for row, (episode, t) in enumerate(playing):
+            steps = np.arange(max(0, t - k + 1), t + 1)  # the episode's last min(t + 1, K) steps
+            expected = np.zeros((k, 5), np.float32)  # positions after the last step hold zeros
+            episode_obs = np.zeros((len(steps), 5), np.float32)
+            episode_obs[:, 0], episode_obs[:, 1] = episode, steps
+            expected[: len(steps)] = (episode_obs - mean) / std
+            np.testing.assert_allclose(states[row], expected, atol=1e-4, err_msg=f"episode {episode}, step {t}")
+            assert timesteps[row].tolist() == steps.tolist() + [0] * (k - len(steps)), (episode, t)
 
 
 def _fake_evaluate(scores):
     probe = np.random.default_rng(5).normal(size=(3, 5)).astype(np.float32)
 
-    def evaluate(act_fn):
-        score = float(np.asarray(act_fn(probe)).sum())
+    def evaluate(policy):
+        score = float(np.asarray(policy.act(probe, np.arange(3), np.ones(3, bool))).sum())
         scores.append(score)
         return score
 
@@ -177,7 +263,10 @@ def test_resume_equals_uninterrupted_and_checkpoints_load_weights_only():
     assert torch.equal(learner.z_star, resumed.z_star)
     # The returned policy is a snapshot that plays the same actions as the learner's final policy.
     probe = np.random.default_rng(1).normal(size=(2, 5)).astype(np.float32)
-    np.testing.assert_array_equal(result.policy.act(probe), resumed_result.policy.act(probe))
+    envs, starts = np.arange(2), np.ones(2, bool)
+    np.testing.assert_array_equal(
+        result.policy.act(probe, envs, starts), resumed_result.policy.act(probe, envs, starts)
+    )
     buffer = io.BytesIO()
     torch.save(result.policy.state_dict(), buffer)
     buffer.seek(0)

@@ -2,19 +2,34 @@
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import numpy as np
 
 ActFn = Callable[[np.ndarray], np.ndarray]
-"""Maps a batch of observations ``(n, obs_dim)`` to actions ``(n, act_dim)``."""
-Evaluate = Callable[[ActFn], float]
+"""Maps a batch of observations ``(n, obs_dim)`` to actions ``(n, act_dim)``; no memory of earlier steps."""
+
+
+class ContextPolicy(ABC):
+    """A policy whose actions depend on the episode so far (OPPO keeps each env's last K steps).
+
+    An evaluator calls ``act(observations, env_ids, episode_start)`` once a step: ``env_ids`` (n,)
+    names the env of each row and ``episode_start`` (n,) marks the rows whose observation is the
+    first of an episode (the env was just reset). A plain ``ActFn`` is called with observations only.
+    """
+
+    @abstractmethod
+    def act(self, observations: np.ndarray, env_ids: np.ndarray, episode_start: np.ndarray) -> np.ndarray: ...
+
+
+Evaluate = Callable[[ActFn | ContextPolicy], float]
 """Plays the evaluation episodes with a policy and returns the task metric (percent success or return)."""
 
 
 class Policy(Protocol):
-    def act(self, observations: np.ndarray) -> np.ndarray: ...
+    """A learnt policy: the pipeline saves its ``state_dict``; it is played as an ``ActFn`` or a ``ContextPolicy``."""
 
     def state_dict(self) -> dict: ...
 

@@ -12,21 +12,25 @@ Metaworld's own sampler, continuous and not limited to MT1's 50 variations, as t
 environments do (``clarify.tasks.envs``); the draw is a function of the episode's reset seed, so
 every evaluation of a run plays the same goals. ``"fixed"`` draws each episode's goal from the 50
 MT1 variations of the evaluation seed.
+
+A policy with a context (``clarify.policy.base.ContextPolicy``, OPPO) is told every step which env
+each row is and which rows start an episode; a plain ``ActFn`` (IQL) gets the observations only.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Self
 
 import numpy as np
 
 from clarify.errors import ClarifyError
+from clarify.policy.base import ActFn, ContextPolicy
 from clarify.tasks import TaskSpec, check_seed, get_task
 from clarify.tasks.envs import Goals, make_env
 
-ActFn = Callable[[np.ndarray], np.ndarray]
-"""A deterministic policy on a batch of raw observations [n, obs_dim] -> actions [n, act_dim]."""
+Playable = ActFn | ContextPolicy
+"""A deterministic policy on a batch of raw observations [n, obs_dim] -> actions [n, act_dim]: a plain
+function of the observations, or a ``ContextPolicy`` also told each row's env and episode starts."""
 
 
 def episode_seeds(seed: int, episodes: int) -> np.ndarray:
@@ -63,10 +67,10 @@ class PolicyEvaluator:
         self.envs = [make_env(self.spec, seed, goals=goals) for _ in range(self.num_envs)]
         self.last_result: dict | None = None
 
-    def __call__(self, act_fn: ActFn, step: int | None = None) -> float:
+    def __call__(self, act_fn: Playable, step: int | None = None) -> float:
         return self.run(act_fn)["score"]
 
-    def run(self, act_fn: ActFn) -> dict:
+    def run(self, act_fn: Playable) -> dict:
         spec, envs, episodes = self.spec, self.envs, self.episodes
         returns = np.zeros(episodes)
         lengths = np.zeros(episodes, dtype=np.int64)
@@ -74,6 +78,7 @@ class PolicyEvaluator:
         goals: list[list[float]] = [[] for _ in range(episodes)]
         observations = np.zeros((len(envs), spec.obs_dim), np.float32)
         running = [-1] * len(envs)  # the episode each env plays (-1: none left)
+        episode_start = np.zeros(len(envs), bool)  # the env's observation is its episode's first
         next_episode = 0
 
         def start(k: int) -> None:
@@ -81,6 +86,7 @@ class PolicyEvaluator:
             if next_episode < episodes:
                 running[k] = next_episode
                 observations[k], info = envs[k].reset(seed=int(self.seeds[next_episode]))
+                episode_start[k] = True
                 if "goal" in info:
                     goals[next_episode] = info["goal"].tolist()
                 next_episode += 1
@@ -93,7 +99,12 @@ class PolicyEvaluator:
             active = [k for k, j in enumerate(running) if j >= 0]
             if not active:
                 break
-            actions = np.asarray(act_fn(observations[active]), dtype=np.float32)
+            if isinstance(act_fn, ContextPolicy):
+                played = act_fn.act(observations[active], np.asarray(active), episode_start[active])
+            else:
+                played = act_fn(observations[active])
+            episode_start[active] = False
+            actions = np.asarray(played, dtype=np.float32)
             if actions.shape != (len(active), spec.act_dim):
                 raise ClarifyError(
                     f"evaluate_policy: act_fn returned shape {actions.shape}, expected {(len(active), spec.act_dim)}"
@@ -141,7 +152,7 @@ class PolicyEvaluator:
 
 def evaluate_policy(
     task: str | TaskSpec,
-    act_fn: ActFn,
+    act_fn: Playable,
     episodes: int = 20,
     seed: int = 0,
     num_envs: int | None = None,

@@ -31,11 +31,11 @@ context position exactly as z did in training (the original left-pads z with zer
 an episode's first K - 1 steps play with the shorter context of the steps so far (the causal
 policy then computes exactly what it computed on a training segment starting at an episode start).
 
-Evaluation: ``OPPOPolicy.act`` keeps, for every env of the evaluator's batch, the last K states and
-actions. ``PolicyEvaluator`` does not say when an episode starts, so ``act`` infers it: a new batch
-size starts every row afresh, and a row whose counter reached the task's horizon starts again
-(every env of a task runs exactly ``horizon`` steps unless ``stop_on_success``); an evaluator that
-knows better passes ``env_ids`` and ``episode_start`` (``OPPOPolicy.act``).
+Evaluation: ``OPPOPolicy`` is a ``ContextPolicy``: it keeps, for every env of the evaluator
+(keyed by the env id the evaluator passes), the last K states and actions of the env's episode, and
+forgets them exactly when the evaluator marks that env's observation as an episode start. Nothing is
+inferred from the batch size or the step count (episodes stopped at their first success, and envs
+dropped once no episode is left, change both).
 """
 
 from __future__ import annotations
@@ -57,8 +57,7 @@ from clarify.feedback.labels import Label
 from clarify.nets.normalize import state_normalizer
 from clarify.nets.snapshot import TrainerSnapshot
 from clarify.nets.transformer import TransformerBlock, dropout, init_gpt_weights, use_cpu_bf16
-from clarify.policy.base import Evaluate, PolicyResult
-from clarify.tasks import get_task
+from clarify.policy.base import ContextPolicy, Evaluate, PolicyResult
 
 LOSS_NAMES = ("loss", "recon", "pref", "norm", "z_star_pref")
 
@@ -168,8 +167,8 @@ class ConditionedPolicy(nn.Module):
 # The policy played at evaluation
 
 
-class OPPOPolicy:
-    """pi(a | s, z*) with a per-env context of the last K steps (see the module docstring on episode starts)."""
+class OPPOPolicy(ContextPolicy):
+    """pi(a | s, z*) with a context of the last K steps per env (the module docstring, "Evaluation")."""
 
     def __init__(
         self,
@@ -178,13 +177,12 @@ class OPPOPolicy:
         state_mean: np.ndarray,
         state_std: np.ndarray,
         context_length: int,
-        horizon: int,
         max_timestep: int,
     ):
         self.policy = policy
         self.z_star = z_star
         self.state_mean, self.state_std = state_mean, state_std
-        self.context_length, self.horizon, self.max_timestep = context_length, horizon, max_timestep
+        self.context_length, self.max_timestep = context_length, max_timestep
         self.device = z_star.device
         self.obs_dim = policy.state_token.in_features
         self.act_dim = policy.to_action.out_features
@@ -196,48 +194,40 @@ class OPPOPolicy:
         self._actions = torch.zeros(n, k, self.act_dim, device=self.device)
         self._timesteps = torch.zeros(n, k, dtype=torch.int64, device=self.device)
         self._steps = np.zeros(n, np.int64)  # steps played in each env's current episode
+        self._started = np.zeros(n, bool)  # the env has begun an episode
 
     def _grow(self, n: int) -> None:
         """Room for envs 0..n-1, keeping the contexts of the envs already seen."""
-        old = (self._states, self._actions, self._timesteps, self._steps)
+        old = (self._states, self._actions, self._timesteps, self._steps, self._started)
         self._reset_all(n)
         m = len(old[3])
         self._states[:m], self._actions[:m], self._timesteps[:m] = old[:3]
-        self._steps[:m] = old[3]
+        self._steps[:m], self._started[:m] = old[3:]
 
     def reset(self) -> None:
-        """Forget every context (the next ``act`` starts new episodes)."""
+        """Forget every context (every env must then start an episode)."""
         self._reset_all(0)
 
     @torch.no_grad()
-    def act(
-        self,
-        observations: np.ndarray,
-        env_ids: np.ndarray | None = None,
-        episode_start: np.ndarray | None = None,
-    ) -> np.ndarray:
+    def act(self, observations: np.ndarray, env_ids: np.ndarray, episode_start: np.ndarray) -> np.ndarray:
         """Deterministic actions ``(n, act_dim)`` for one observation per env; updates each env's context.
 
-        ``env_ids`` (n,) names the env of each row and ``episode_start`` (n,) bool marks rows whose
-        observation is an episode's first; an evaluator that passes both may step envs in any order
-        and with episodes of any length. Without them row i is env i, a new batch size restarts every
-        env, and an env restarts after ``horizon`` steps (lockstep episodes of the task's length).
+        ``env_ids`` (n,) names the env of each row (distinct; any order, any subset of the envs) and
+        ``episode_start`` (n,) bool marks the rows whose observation is an episode's first: those envs
+        forget their context before acting.
         """
         observations = np.asarray(observations, np.float32)
         n = len(observations)
-        if env_ids is None:
-            if n != len(self._steps):
-                self._reset_all(n)
-            slots = np.arange(n)
-        else:
-            slots = np.asarray(env_ids, np.int64).reshape(n)
-            if n and slots.max() >= len(self._steps):
-                self._grow(int(slots.max()) + 1)
-        restart = self._steps[slots] >= self.horizon
-        if episode_start is not None:
-            restart |= np.asarray(episode_start, bool).reshape(n)
+        slots = np.asarray(env_ids, np.int64).reshape(n)
+        restart = np.asarray(episode_start, bool).reshape(n)
+        if len(np.unique(slots)) != n or (n and slots.min() < 0):
+            raise ClarifyError(f"oppo: env_ids must be distinct non-negative ids, got {slots.tolist()}")
+        if n and slots.max() >= len(self._steps):
+            self._grow(int(slots.max()) + 1)
+        self._started[slots[restart]] = True
+        if not self._started[slots].all():
+            raise ClarifyError(f"oppo: env {int(slots[~self._started[slots]][0])} acts before its episode started")
         self._steps[slots[restart]] = 0
-
         index = torch.as_tensor(slots, device=self.device)
         states, actions, timesteps = self._states[index], self._actions[index], self._timesteps[index]
         steps = torch.as_tensor(self._steps[slots], device=self.device)
@@ -263,8 +253,6 @@ class OPPOPolicy:
         self._states[index], self._actions[index], self._timesteps[index] = states, actions, timesteps
         self._steps[slots] += 1
         return chosen.float().cpu().numpy()
-
-    __call__ = act
 
     def state_dict(self) -> dict:
         return {
@@ -304,7 +292,6 @@ class OPPOLearner(TrainerSnapshot):
         self.segments = segments
         self.device = torch.device(device)
         self.seed = seed
-        self.horizon = get_task(view.task).horizon
         timesteps = view.timesteps
         if int(timesteps.max()) >= config.max_timestep:
             raise ClarifyError(
@@ -433,7 +420,6 @@ class OPPOLearner(TrainerSnapshot):
             self.state_mean,
             self.state_std,
             self.config.context_length,
-            self.horizon,
             self.config.max_timestep,
         )
 
@@ -472,7 +458,7 @@ class OPPOLearner(TrainerSnapshot):
                 losses = dict(zip(LOSS_NAMES, (sums / count).tolist()))
                 sums.zero_()
                 count = 0
-                score = float(evaluate(self.current_policy().act))
+                score = float(evaluate(self.current_policy()))
                 curve.append((step, score))
                 on_eval(step, score, losses)
                 if on_checkpoint is not None:
@@ -483,7 +469,6 @@ class OPPOLearner(TrainerSnapshot):
             self.state_mean,
             self.state_std,
             config.context_length,
-            self.horizon,
             config.max_timestep,
         )
         return PolicyResult(policy=snapshot, curve=curve)
