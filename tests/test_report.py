@@ -132,6 +132,25 @@ def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):
     assert "Feedback budgets: dial-turn 500 (paper 1000)" in main_table  # the most common budget, said so
 
 
+def test_the_paper_mr_column_of_the_budget_table_comes_with_its_caveat(tmp_path, capsys):
+    for budget in (500, 1000):
+        fake_run(tmp_path / f"fb{budget}/mr", method="mr", score=10.0, feedback=budget)
+        fake_run(tmp_path / f"fb{budget}/clarify", method="clarify", score=30.0, feedback=budget)
+    caveat = ("The paper's MR at 1,000 queries (dial-turn 57.33 ± 5.02, sweep-into 61.00 ± 7.52) is Table 1's "
+              "OPRL row (57.33 ± 25.02, 61.00 ± 7.52), not its MR row (14.46 ± 5.27, 23.25 ± 9.67)")
+    assert main(["report", str(tmp_path), "--paper"]) == 0
+    budget_table = capsys.readouterr().out.split("### Table 2")[1].split("###")[0]
+    assert "| 1000 |  | 10.00 (paper 57.33 ± 5.02) |" in budget_table
+    assert caveat in budget_table
+    assert main(["report", str(tmp_path)]) == 0  # no paper numbers, no caveat
+    assert caveat not in capsys.readouterr().out
+    for budget in (500, 1000):  # CLARIFY's paper column alone has no caveat
+        fake_run(tmp_path / f"clarify-only/fb{budget}", method="clarify", score=30.0, feedback=budget)
+    assert main(["report", str(tmp_path / "clarify-only"), "--paper"]) == 0
+    budget_table = capsys.readouterr().out.split("### Table 2")[1].split("###")[0]
+    assert "| 1000 |  | 30.00 (paper 77.50 ± 3.01) |" in budget_table and caveat not in budget_table
+
+
 def test_report_refuses_a_folder_without_runs(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ClarifyError, match="no run directories found"):

@@ -100,6 +100,13 @@ TABLE2: dict[str, dict[str, dict[int, Stat]]] = {
 }
 """Table 2: task -> method -> budget -> (mean, std), skip rate 0.5."""
 
+TABLE2_NOTES: dict[str, str] = {
+    "mr": "The paper's MR at 1,000 queries (dial-turn 57.33 ± 5.02, sweep-into 61.00 ± 7.52) is Table 1's "
+    "OPRL row (57.33 ± 25.02, 61.00 ± 7.52), not its MR row (14.46 ± 5.27, 23.25 ± 9.67), although both "
+    "tables are at skip rate 0.5 and 1,000 queries: the paper contradicts itself (docs/fidelity.md).",
+}
+"""Table 2: method -> a caveat on the paper's numbers for it, printed with them by ``clarify report --paper``."""
+
 TABLE3: dict[str, dict[str, float]] = {
     # skip rate 0.5; percent of labelled queries the teacher answered (no std in the paper)
     "clarify": {"dial-turn": 76.33, "hammer": 62.67, "sweep-into": 68.67, "walker-walk": 46.86},

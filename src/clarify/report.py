@@ -677,7 +677,7 @@ def table3(records: list[RunRecord], paper: bool) -> Table | None:
 
 def table2(records: list[RunRecord], paper: bool) -> Table | None:
     """Rows budget x columns (task, method): only for (task, method, skip rate) with two or more budgets."""
-    from clarify.paper_results import TABLE2
+    from clarify.paper_results import TABLE2, TABLE2_NOTES
 
     asking = [r for r in records if _asks_queries(r.method, records) and not r.variant]
     columns = sorted({(r.skip_rate, r.task, r.method) for r in asking},
@@ -691,6 +691,7 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
     cells = {(b, c): _stats([r for r in asking if (r.skip_rate, r.task, r.method) == c and r.budget == b], "policy")
              for b in budgets for c in columns}
     asked = max(c.seeds for c in cells.values())
+    referenced: set[str] = set()  # methods whose paper numbers the table prints
     for budget in budgets:
         row = [str(budget), ""]
         for column in columns:
@@ -699,6 +700,7 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
             reference = TABLE2.get(column[1], {}).get(column[2], {}).get(budget) if paper and column[0] == 0.5 else None
             if reference:
                 text += f" (paper {reference[0]:.2f} ± {reference[1]:.2f})"
+                referenced.add(column[2])
             row.append(text)
             csv_rows.append({"table": "table2", "block": column[0], "row": budget, "column": f"{column[1]} {column[2]}",
                              "mean": stats.mean, "std": stats.std, "seeds_finished": len(stats.values),
@@ -707,8 +709,9 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
                              "paper_mean": reference[0] if reference else None,
                              "paper_std": reference[1] if reference else None})
         rows.append(row)
-    return Table("table2", "Table 2: policy performance by number of queries", header, rows, csv_rows,
-                 ["Mean ± std over seeds of the last-5-evaluation mean."])
+    notes = ["Mean ± std over seeds of the last-5-evaluation mean."]
+    notes += [TABLE2_NOTES[m] for m in sorted(referenced) if m in TABLE2_NOTES]
+    return Table("table2", "Table 2: policy performance by number of queries", header, rows, csv_rows, notes)
 
 
 def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool, axis: Callable[[RunRecord], Any],
