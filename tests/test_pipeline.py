@@ -117,6 +117,21 @@ def test_iql_gt_needs_no_labels(dataset_path, tmp_path):
     assert summary["policy"]["last5_mean"] is not None
 
 
+def test_lire_reward_trained_once_after_the_last_round(dataset_path, tmp_path):
+    """reward.train_rounds=last (LiRE's code): no reward training until the last round closes, then one
+    training of reward.epochs passes over every pair of the lists."""
+    path, _ = dataset_path
+    overrides = {"task": "dial-turn", "method": "lire", "feedback": 150, "iql": {"num_updates": 10, "eval_every": 10},
+                 "reward": {"train_rounds": "last", "epochs": 3, "batch_size": 64}}
+    summary = Run(resolve("smoke", overrides), path, tmp_path / "lire", progress=False).execute()
+    rounds = [e for e in RunDir(tmp_path / "lire").read_metrics() if e["event"] == "round"]
+    assert [e["round"] for e in rounds] == [0, 1, 2]
+    assert all("reward_steps" not in e and e["heldout_pair_accuracy"] is None for e in rounds[:2])
+    last = rounds[-1]
+    assert last["reward_epochs"] == 3 and last["reward_steps"] == 3 * -(-last["reward_labels_used"] // 64)
+    assert summary["reward"]["pair_accuracy"] == last["heldout_pair_accuracy"] is not None
+
+
 @pytest.mark.parametrize(
     "args,message",
     [

@@ -39,8 +39,9 @@ def test_equal_label_is_a_half_half_target():
     assert a.grad.abs().item() < 1e-7 and b.grad.abs().item() < 1e-7
 
 
-def test_batched_ensemble_equals_independent_mlps():
-    config = RewardConfig(members=3, hidden_dim=16, hidden_layers=3)
+@pytest.mark.parametrize("activation, module", [("relu", nn.ReLU), ("leaky_relu", nn.LeakyReLU)])
+def test_batched_ensemble_equals_independent_mlps(activation, module):
+    config = RewardConfig(members=3, hidden_dim=16, hidden_layers=3, activation=activation)
     ensemble = EnsembleMLP(7, config, torch.Generator().manual_seed(0))
     x = torch.randn(11, 7)
     out = ensemble(x)
@@ -51,7 +52,7 @@ def test_batched_ensemble_equals_independent_mlps():
             linear = nn.Linear(w.shape[1], w.shape[2])
             linear.weight.data = w[k].T.clone()
             linear.bias.data = b[k, 0].clone()
-            layers += [linear, nn.Tanh() if i == len(ensemble.weights) - 1 else nn.ReLU()]
+            layers += [linear, nn.Tanh() if i == len(ensemble.weights) - 1 else module()]
         mlp = nn.Sequential(*layers)
         torch.testing.assert_close(out[k], mlp(x).squeeze(-1))
     # members get different inputs when given a (members, n, d) batch
@@ -152,6 +153,40 @@ def test_epochs_schedule_makes_n_passes():
         np.testing.assert_array_equal(counts, 3 * expected_counts)
 
 
+def _record_lr(trainer) -> list[float]:
+    """Wraps the optimiser so the learning rate of every gradient step is recorded."""
+    seen = []
+    step = trainer.optimizer.step
+
+    def recorded(*args, **kwargs):
+        seen.append(trainer.optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    trainer.optimizer.step = recorded
+    return seen
+
+
+def test_lr_decay_is_lire_step_lr_over_each_training():
+    # 200 labels at batch 64: 4 steps an epoch; 25 epochs with the lr x 0.9 every 10 (LiRE's StepLR).
+    trainer, queries, labels, _, _, _ = _setup(epochs=25, batch_size=64, lr=1e-3, lr_decay=0.9, lr_decay_epochs=10)
+    seen = _record_lr(trainer)
+    trainer.train(queries, labels)
+    reference = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-3)
+    scheduler = torch.optim.lr_scheduler.StepLR(reference, step_size=10, gamma=0.9)
+    expected = []
+    for _ in range(25):
+        expected += [reference.param_groups[0]["lr"]] * 4
+        reference.step()
+        scheduler.step()
+    assert seen == pytest.approx(expected, rel=1e-12) and seen[-1] == pytest.approx(1e-3 * 0.81)
+    trainer.train(queries, labels)  # the next training starts again from reward.lr
+    assert seen[100:] == pytest.approx(expected, rel=1e-12)
+    constant, queries, labels, _, _, _ = _setup(epochs=25, batch_size=64, lr=1e-3)
+    seen = _record_lr(constant)
+    constant.train(queries, labels)
+    assert set(seen) == {1e-3}  # the default decay 1: constant
+
+
 def test_early_stop_schedule_stops_at_the_first_epoch_reaching_the_threshold():
     trainer, queries, labels, _, _, _ = _setup(schedule="early_stop", epochs=40, early_stop_accuracy=0.8, batch_size=64)
     count = _count_steps(trainer)
@@ -235,3 +270,16 @@ def test_disagreement_and_relabel():
 def test_reward_config_rejects_bad_values(field, value):
     with pytest.raises(ClarifyError):
         RewardConfig(**{field: value})
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("activation", "gelu", "reward.activation must be relu or leaky_relu, got 'gelu'"),
+    ("lr_decay", 0.0, "reward.lr_decay must be in (0, 1], got 0.0"),
+    ("lr_decay", 1.5, "reward.lr_decay must be in (0, 1], got 1.5"),
+    ("lr_decay_epochs", 0, "reward.lr_decay_epochs must be >= 1, got 0"),
+    ("train_rounds", "first", "reward.train_rounds must be every or last, got 'first'"),
+])
+def test_reward_config_names_the_bad_lire_switch(field, value, message):
+    with pytest.raises(ClarifyError) as error:
+        RewardConfig(**{field: value})
+    assert str(error.value) == message

@@ -87,9 +87,17 @@ class RewardConfig:
     hidden_dim: int = 256
     """Width of each hidden layer."""
     hidden_layers: int = 3
-    """Number of hidden layers (ReLU); the output layer has a tanh."""
+    """Number of hidden layers; the output layer has a tanh."""
+    activation: Literal["relu", "leaky_relu"] = "relu"
+    """Hidden-layer activation: relu (Table 9) or leaky_relu (slope 0.01; LiRE's code)."""
     lr: float = 3e-4
     """Adam learning rate."""
+    lr_decay: float = 1.0
+    """Multiply the lr by this every lr_decay_epochs epochs of one training (1: constant, Table 9; LiRE: 0.9)."""
+    lr_decay_epochs: int = 10
+    """lr_decay's period in passes over the labelled queries, counted from each training's start (LiRE: 10)."""
+    train_rounds: Literal["every", "last"] = "every"
+    """Train after every round (Algorithm 1) or once, from its init, after the last on every label (LiRE's code)."""
     batch_size: int = 128
     """Labelled queries per gradient step (each member draws its own shuffle)."""
     epochs: int = 50
@@ -113,7 +121,14 @@ class RewardConfig:
             hidden_layers=self.hidden_layers,
             batch_size=self.batch_size,
             relabel_batch=self.relabel_batch,
+            lr_decay_epochs=self.lr_decay_epochs,
         )
+        _require(self.activation in ("relu", "leaky_relu"),
+                 f"reward.activation must be relu or leaky_relu, got {self.activation!r}")
+        _require(math.isfinite(self.lr_decay) and 0 < self.lr_decay <= 1,
+                 f"reward.lr_decay must be in (0, 1], got {self.lr_decay}")
+        _require(self.train_rounds in ("every", "last"),
+                 f"reward.train_rounds must be every or last, got {self.train_rounds!r}")
         _require(self.epochs >= 0, f"reward.epochs must be >= 0, got {self.epochs}")
         _require(self.steps >= 0, f"reward.steps must be >= 0, got {self.steps}")
         _require(

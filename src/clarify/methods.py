@@ -214,6 +214,11 @@ def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
                 f"selector {selector.name!r} ranks by ensemble disagreement, but method {method.name!r} "
                 "has no reward ensemble of 2 or more members"
             )
+        if selector.needs_disagreement and reward is not None and not reward.trains_every_round:
+            raise ClarifyError(
+                f"selector {selector.name!r} ranks by the disagreement of a reward model trained every round; "
+                "reward.train_rounds=last trains it only after the last"
+            )
     encoder = None
     if method.uses_encoder:
         encoder = EncoderTrainer(

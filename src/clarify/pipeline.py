@@ -263,7 +263,7 @@ class Run:
             steps = cfg.encoder.n_init_steps if r == 0 else cfg.encoder.n_emb_steps
             encoder_losses = parts.encoder.train(self.buffer, steps)
         reward_stats = {}
-        if parts.reward is not None:
+        if parts.reward is not None and (parts.reward.trains_every_round or self.budget_spent):
             reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
             self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
         quality = self.quality or {"pair_accuracy": None, "return_spearman": None}

@@ -14,6 +14,7 @@ from clarify.feedback.teacher import ScriptedTeacher
 
 class GroundTruthReward:
     ensemble_size = 1
+    trains_every_round = True
 
     def __init__(self, teacher: ScriptedTeacher):
         self._teacher = teacher

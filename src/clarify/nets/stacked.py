@@ -21,14 +21,17 @@ import torch.nn.functional as F
 from torch import nn
 
 OutputActivation = Literal["identity", "tanh"]
+HiddenActivation = Literal["relu", "leaky_relu"]
 
 
 class StackedMLP(nn.Module):
-    """``n_stacks`` ReLU MLPs ``dims[0] -> dims[1] -> ... -> dims[-1]`` with independent weights.
+    """``n_stacks`` MLPs ``dims[0] -> dims[1] -> ... -> dims[-1]`` with independent weights.
 
-    The output layer has no activation (``output="identity"``) or a tanh. Weights and biases start
-    at nn.Linear's default, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), drawn from ``generator`` layer by
-    layer (the weights of all stacks as [S, in, out], then the biases as [S, 1, out]).
+    The hidden layers have a ReLU or, with ``hidden="leaky_relu"`` (``forward`` only, not
+    ``ManualPass``), PyTorch's default LeakyReLU (slope 0.01); the output layer has no activation
+    (``output="identity"``) or a tanh. Weights and biases start at nn.Linear's default,
+    U(-1/sqrt(fan_in), 1/sqrt(fan_in)), drawn from ``generator`` layer by layer (the weights of all
+    stacks as [S, in, out], then the biases as [S, 1, out]).
     """
 
     def __init__(
@@ -37,6 +40,7 @@ class StackedMLP(nn.Module):
         dims: Sequence[int],
         output: OutputActivation = "identity",
         *,
+        hidden: HiddenActivation = "relu",
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
@@ -46,7 +50,9 @@ class StackedMLP(nn.Module):
             raise ValueError(f"StackedMLP needs n_stacks >= 1 and >= 2 positive dims, got {n_stacks}, {list(dims)}")
         if output not in ("identity", "tanh"):
             raise ValueError(f"unknown output activation {output!r}")
-        self.n_stacks, self.dims, self.output = n_stacks, tuple(dims), output
+        if hidden not in ("relu", "leaky_relu"):
+            raise ValueError(f"unknown hidden activation {hidden!r}")
+        self.n_stacks, self.dims, self.output, self.hidden = n_stacks, tuple(dims), output, hidden
         self.layers = nn.ParameterList(
             nn.Parameter(torch.empty(n_stacks, fan_out, fan_in + 1, device=device, dtype=dtype))
             for fan_in, fan_out in zip(dims[:-1], dims[1:])
@@ -88,7 +94,7 @@ class StackedMLP(nn.Module):
                 weight, bias = weight[index], bias[index]
             x = torch.baddbmm(bias, x, weight)
             if i < last:
-                x = F.relu(x)
+                x = F.relu(x) if self.hidden == "relu" else F.leaky_relu(x)
             elif self.output == "tanh":
                 x = torch.tanh(x)
         return x
@@ -174,6 +180,8 @@ class ManualPass:
         trained: slice,
         matmul_dtype: torch.dtype | None = None,
     ):
+        if mlp.hidden != "relu":
+            raise ValueError(f"ManualPass: its backward is a ReLU's, the MLP's hidden layers are {mlp.hidden}")
         layers = [layer.detach() for layer in mlp.layers]
         slot_stacks = list(slot_stacks)
         bounds = [0, *itertools.accumulate(group_sizes)]

@@ -17,6 +17,11 @@ class RewardModel(Protocol):
         """Independent members (1 for a single model): disagreement-based selectors need 2 or more."""
         ...
 
+    @property
+    def trains_every_round(self) -> bool:
+        """True: ``train`` after every round (Algorithm 1); False: only after the last round, on every label."""
+        ...
+
     def train(self, queries: np.ndarray, labels: np.ndarray) -> dict[str, float]:
         """One round's training on every labelled pair so far.
 

@@ -21,11 +21,12 @@ from clarify.nets.stacked import StackedMLP
 
 class EnsembleMLP(StackedMLP):
     """``members`` independent MLPs ``r(s, a) -> (-1, 1)`` evaluated as one batched network (a
-    ``StackedMLP`` with a tanh output, trained by autograd); nn.Linear's init from ``generator``."""
+    ``StackedMLP`` with ``config.activation`` hidden layers and a tanh output, trained by autograd);
+    nn.Linear's init from ``generator``."""
 
     def __init__(self, in_dim: int, config: RewardConfig, generator: torch.Generator | None = None):
         dims = [in_dim] + [config.hidden_dim] * config.hidden_layers + [1]
-        super().__init__(config.members, dims, output="tanh", generator=generator)
+        super().__init__(config.members, dims, output="tanh", hidden=config.activation, generator=generator)
         self.members = config.members
 
     @property
@@ -108,6 +109,10 @@ class RewardTrainer:
         """Members whose disagreement the OPRL / CLARIFY selectors rank by."""
         return self.config.members
 
+    @property
+    def trains_every_round(self) -> bool:
+        return self.config.train_rounds == "every"
+
     def segment_returns(self, starts: torch.Tensor) -> torch.Tensor:
         """Per-member predicted returns of segments; ``starts`` ``(members, n)`` or ``(n,)`` → ``(members, n)``."""
         rows = starts.unsqueeze(-1) + self._offsets  # (..., n, H)
@@ -167,7 +172,9 @@ class RewardTrainer:
         reshuffling when a pass ends; ``epochs`` makes ``config.epochs`` passes; ``early_stop`` makes up
         to ``config.epochs`` passes and stops after the first whose train ``accuracy`` reaches
         ``config.early_stop_accuracy`` (the authors' code). Each member draws its own shuffle and
-        gradients are zeroed every minibatch.
+        gradients are zeroed every minibatch. The learning rate is ``config.lr`` times
+        ``config.lr_decay`` to the number of whole ``config.lr_decay_epochs`` passes done in this call
+        (LiRE's StepLR; constant at the default decay 1).
         """
         queries = np.asarray(queries, np.int64).reshape(-1, 2)
         labels = np.asarray(labels).reshape(-1)
@@ -197,6 +204,9 @@ class RewardTrainer:
                 pair = starts[idx]  # (members, b, 2)
                 returns = self.segment_returns(pair.reshape(members, -1)).reshape(members, -1, 2)
                 loss = self.loss(returns[..., 0], returns[..., 1], targets[idx]) * members
+                decays = len(losses) // batches_per_epoch // cfg.lr_decay_epochs
+                for group in self.optimizer.param_groups:
+                    group["lr"] = cfg.lr * cfg.lr_decay**decays
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()

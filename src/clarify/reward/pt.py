@@ -127,6 +127,7 @@ class PTRewardModel(TrainerSnapshot):
     """PT as a ``clarify.reward.base.RewardModel``: ``PTRewardModel(view, segments, config, device=, seed=)``."""
 
     ensemble_size = 1
+    trains_every_round = True
 
     def __init__(
         self,
