@@ -9,7 +9,7 @@ import torch
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
-from clarify.reward.pt import PTConfig, PTRewardModel, preference_cross_entropy
+from clarify.reward.pt import PTConfig, PTRewardModel, preference_cross_entropy, warmup_cosine_lr
 from conftest import synthetic_dataset
 
 TINY = {"embed_dim": 32, "n_heads": 2, "attention_dim": 16, "batch_size": 32, "epochs": 5}
@@ -109,6 +109,57 @@ def test_relabel_uses_windows_ending_at_t_inside_one_episode():
     changed = pt.relabel()
     np.testing.assert_allclose(changed[25:], rewards[25:], atol=1e-5)
     assert not np.allclose(changed[:25], rewards[:25])
+
+
+def test_warmup_cosine_is_pt_schedule_by_hand():
+    # 100 steps from 1e-4, 10 of warm-up to the 1e-3 peak, then a half cosine back to 1e-4.
+    lr = [warmup_cosine_lr(k, 100, 1e-4, 10.0, 0.1) for k in range(101)]
+    assert lr[0] == pytest.approx(1e-4) and lr[5] == pytest.approx(5.5e-4) and lr[10] == pytest.approx(1e-3)
+    assert lr[55] == pytest.approx(5.5e-4) and lr[100] == pytest.approx(1e-4)
+    assert lr[32] == pytest.approx(1e-4 + 9e-4 * 0.5 * (1 + np.cos(np.pi * 22 / 90)))
+    assert all(a < b for a, b in zip(lr[:10], lr[1:11])) and all(a > b for a, b in zip(lr[10:100], lr[11:101]))
+    assert warmup_cosine_lr(0, 7, 1e-4, 10.0, 0.0) == pytest.approx(1e-3)  # no warm-up: starts at the peak
+
+
+def _record_lr(pt) -> list[float]:
+    seen = []
+    step = pt.optimizer.step
+
+    def recorded(*args, **kwargs):
+        seen.append(pt.optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    pt.optimizer.step = recorded
+    return seen
+
+
+def test_training_follows_the_configured_lr_schedule():
+    _, segments, pt = _model(lr=1e-4, epochs=6, lr_schedule="warmup_cosine", lr_warmup_fraction=0.2)
+    queries = segments.starts[np.random.default_rng(0).integers(len(segments), size=(70, 2))]
+    labels = np.full(70, Label.FIRST, np.int8)
+    seen = _record_lr(pt)
+    pt.train(queries, labels)  # 70 labels at batch 32: 3 steps an epoch, 18 in all
+    assert seen == pytest.approx([warmup_cosine_lr(k, 18, 1e-4, 10.0, 0.2) for k in range(18)], rel=1e-12)
+    assert max(seen) == pytest.approx(1e-3)
+    pt.train(queries, labels)  # each training runs the schedule again
+    assert seen[18:] == pytest.approx(seen[:18], rel=1e-12)
+    _, _, constant = _model(lr=1e-4, epochs=6)
+    seen = _record_lr(constant)
+    constant.train(queries, labels)
+    assert set(seen) == {1e-4}  # the default: constant
+    assert constant.trains_every_round and not _model(train_rounds="last")[2].trains_every_round
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("lr_schedule", "cosine", "pt.lr_schedule must be constant or warmup_cosine, got 'cosine'"),
+    ("lr_warmup_fraction", 1.0, "pt.lr_warmup_fraction must be in [0, 1), got 1.0"),
+    ("lr_peak_multiplier", 0.5, "pt.lr_peak_multiplier must be >= 1, got 0.5"),
+    ("train_rounds", "first", "pt.train_rounds must be every or last, got 'first'"),
+])
+def test_schedule_settings_are_checked(field, value, message):
+    with pytest.raises(ClarifyError) as error:
+        PTConfig(**{field: value})
+    assert str(error.value) == message
 
 
 def test_disagreement_is_refused():

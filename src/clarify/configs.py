@@ -375,6 +375,14 @@ class PTConfig:
     """Feed-forward activation (PT overrides GPT-2's GELU with ReLU; BASELINES.md pitfall 6)."""
     lr: float = 3e-4
     """AdamW learning rate, constant (PT's warmup-cosine ran between 1e-4 and a 1e-3 peak; pitfall 9)."""
+    lr_schedule: Literal["constant", "warmup_cosine"] = "constant"
+    """constant lr, or PT's code: lr -> lr x lr_peak_multiplier over lr_warmup_fraction of a training, cosine back."""
+    lr_warmup_fraction: float = 0.1
+    """warmup_cosine: the share of one training's steps spent warming up linearly (PT: 0.1)."""
+    lr_peak_multiplier: float = 10.0
+    """warmup_cosine: the peak learning rate as a multiple of lr (PT: 10, i.e. 1e-3 from 1e-4)."""
+    train_rounds: Literal["every", "last"] = "every"
+    """Train after every round, or once after the last on every label (PT's code; with epochs 10000 its length)."""
     weight_decay: float = 1e-4
     """AdamW weight decay (PT: 1e-4)."""
     batch_size: int = 256
@@ -415,6 +423,14 @@ class PTConfig:
             raise ClarifyError(f"pt.weight_decay must be >= 0, got {self.weight_decay}")
         if self.epochs < 0:
             raise ClarifyError(f"pt.epochs must be >= 0, got {self.epochs}")
+        if self.lr_schedule not in ("constant", "warmup_cosine"):
+            raise ClarifyError(f"pt.lr_schedule must be constant or warmup_cosine, got {self.lr_schedule!r}")
+        if not 0.0 <= self.lr_warmup_fraction < 1.0:
+            raise ClarifyError(f"pt.lr_warmup_fraction must be in [0, 1), got {self.lr_warmup_fraction}")
+        if not (math.isfinite(self.lr_peak_multiplier) and self.lr_peak_multiplier >= 1.0):
+            raise ClarifyError(f"pt.lr_peak_multiplier must be >= 1, got {self.lr_peak_multiplier}")
+        if self.train_rounds not in ("every", "last"):
+            raise ClarifyError(f"pt.train_rounds must be every or last, got {self.train_rounds!r}")
         if self.activation not in ("relu", "gelu"):
             raise ClarifyError(f"pt.activation must be 'relu' or 'gelu', got {self.activation!r}")
         if self.bf16 not in ("off", "on", "auto"):

@@ -16,8 +16,10 @@ This weighted sum is the ONLY score path (BASELINES.md pitfall 1: the original c
 original code, each a pitfall of BASELINES.md section 4:
 
 - attention logits are scaled by 1/sqrt(attention_dim) (the original divides by sqrt(1); pitfall 2);
-- AdamW at a constant learning rate (``PTConfig.lr``) instead of warmup-cosine peaking at 10x the
-  nominal rate over a known total (pitfall 9): training here is incremental, one budget per round;
+- AdamW at a constant learning rate (``PTConfig.lr``) by default instead of warmup-cosine peaking at
+  10x the nominal rate over a known total (pitfall 9): training here is incremental, one budget per
+  round. ``lr_schedule="warmup_cosine"`` (``warmup_cosine_lr``, over each training's steps) with
+  ``train_rounds="last"`` and ``epochs=10000`` is the original's schedule and length;
 - every epoch covers every label, the last batch partial but never empty (pitfall 9);
 - states are normalised with the dataset's mean and std (+ eps); the original feeds raw states.
 
@@ -38,6 +40,7 @@ never sees. The transformer therefore needs no padding mask.
 from __future__ import annotations
 
 import contextlib
+import math
 
 import numpy as np
 import torch
@@ -123,11 +126,23 @@ def preference_cross_entropy(scores0: torch.Tensor, scores1: torch.Tensor, label
     return -((1 - target_second) * log_p[..., 0] + target_second * log_p[..., 1]).mean()
 
 
+def warmup_cosine_lr(step: int, total: int, lr: float, peak_multiplier: float, warmup_fraction: float) -> float:
+    """The learning rate of step ``step`` (from 0) of ``total``: linear from ``lr`` to ``lr * peak_multiplier``
+    over the first ``int(warmup_fraction * total)`` steps, then a half cosine back to ``lr`` at ``total``
+    (PT's ``optax.warmup_cosine_decay_schedule(lr, 10 lr, warmup, total, end_value=lr)``)."""
+    peak = lr * peak_multiplier
+    warmup = int(warmup_fraction * total)
+    if step < warmup:
+        return lr + (peak - lr) * step / warmup
+    decay = max(total - warmup, 1)
+    progress = min(step - warmup, decay) / decay
+    return lr + (peak - lr) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 class PTRewardModel(TrainerSnapshot):
     """PT as a ``clarify.reward.base.RewardModel``: ``PTRewardModel(view, segments, config, device=, seed=)``."""
 
     ensemble_size = 1
-    trains_every_round = True
 
     def __init__(
         self,
@@ -170,6 +185,10 @@ class PTRewardModel(TrainerSnapshot):
         )
         self.use_bf16 = use_cpu_bf16(config.bf16, self.device)
 
+    @property
+    def trains_every_round(self) -> bool:
+        return self.config.train_rounds == "every"
+
     # -- helpers -------------------------------------------------------------------------------
 
     def _gather(self, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -205,14 +224,23 @@ class PTRewardModel(TrainerSnapshot):
             return metrics
         pairs = torch.as_tensor(queries[usable], device=self.device)
         targets = torch.as_tensor(labels[usable].astype(np.int64), device=self.device)
-        batch = self.config.batch_size
+        config = self.config
+        batch = config.batch_size
+        total = config.epochs * -(-n // batch)
+        step = 0
         self.model.train()
         epoch_loss = torch.zeros((), device=self.device)
-        for _ in range(self.config.epochs):
+        for _ in range(config.epochs):
             order = torch.as_tensor(self.np_rng.permutation(n), device=self.device)
             epoch_loss = torch.zeros((), device=self.device)
             for begin in range(0, n, batch):
                 idx = order[begin : begin + batch]
+                if config.lr_schedule == "warmup_cosine":
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = warmup_cosine_lr(
+                            step, total, config.lr, config.lr_peak_multiplier, config.lr_warmup_fraction
+                        )
+                step += 1
                 loss = self._loss(pairs[idx], targets[idx])
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
