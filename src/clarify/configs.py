@@ -87,9 +87,17 @@ class RewardConfig:
     hidden_dim: int = 256
     """Width of each hidden layer."""
     hidden_layers: int = 3
-    """Number of hidden layers (ReLU); the output layer has a tanh."""
+    """Number of hidden layers; the output layer has a tanh."""
+    activation: Literal["relu", "leaky_relu"] = "relu"
+    """Hidden-layer activation: relu (Table 9) or leaky_relu (slope 0.01; LiRE's code)."""
     lr: float = 3e-4
     """Adam learning rate."""
+    lr_decay: float = 1.0
+    """Multiply the lr by this every lr_decay_epochs epochs of one training (1: constant, Table 9; LiRE: 0.9)."""
+    lr_decay_epochs: int = 10
+    """lr_decay's period in passes over the labelled queries, counted from each training's start (LiRE: 10)."""
+    train_rounds: Literal["every", "last"] = "every"
+    """Train after every round (Algorithm 1) or once, from its init, after the last on every label (LiRE's code)."""
     batch_size: int = 128
     """Labelled queries per gradient step (each member draws its own shuffle)."""
     epochs: int = 50
@@ -113,7 +121,14 @@ class RewardConfig:
             hidden_layers=self.hidden_layers,
             batch_size=self.batch_size,
             relabel_batch=self.relabel_batch,
+            lr_decay_epochs=self.lr_decay_epochs,
         )
+        _require(self.activation in ("relu", "leaky_relu"),
+                 f"reward.activation must be relu or leaky_relu, got {self.activation!r}")
+        _require(math.isfinite(self.lr_decay) and 0 < self.lr_decay <= 1,
+                 f"reward.lr_decay must be in (0, 1], got {self.lr_decay}")
+        _require(self.train_rounds in ("every", "last"),
+                 f"reward.train_rounds must be every or last, got {self.train_rounds!r}")
         _require(self.epochs >= 0, f"reward.epochs must be >= 0, got {self.epochs}")
         _require(self.steps >= 0, f"reward.steps must be >= 0, got {self.steps}")
         _require(
@@ -360,6 +375,14 @@ class PTConfig:
     """Feed-forward activation (PT overrides GPT-2's GELU with ReLU; BASELINES.md pitfall 6)."""
     lr: float = 3e-4
     """AdamW learning rate, constant (PT's warmup-cosine ran between 1e-4 and a 1e-3 peak; pitfall 9)."""
+    lr_schedule: Literal["constant", "warmup_cosine"] = "constant"
+    """constant lr, or PT's code: lr -> lr x lr_peak_multiplier over lr_warmup_fraction of a training, cosine back."""
+    lr_warmup_fraction: float = 0.1
+    """warmup_cosine: the share of one training's steps spent warming up linearly (PT: 0.1)."""
+    lr_peak_multiplier: float = 10.0
+    """warmup_cosine: the peak learning rate as a multiple of lr (PT: 10, i.e. 1e-3 from 1e-4)."""
+    train_rounds: Literal["every", "last"] = "every"
+    """Train after every round, or once after the last on every label (PT's code; with epochs 10000 its length)."""
     weight_decay: float = 1e-4
     """AdamW weight decay (PT: 1e-4)."""
     batch_size: int = 256
@@ -400,6 +423,14 @@ class PTConfig:
             raise ClarifyError(f"pt.weight_decay must be >= 0, got {self.weight_decay}")
         if self.epochs < 0:
             raise ClarifyError(f"pt.epochs must be >= 0, got {self.epochs}")
+        if self.lr_schedule not in ("constant", "warmup_cosine"):
+            raise ClarifyError(f"pt.lr_schedule must be constant or warmup_cosine, got {self.lr_schedule!r}")
+        if not 0.0 <= self.lr_warmup_fraction < 1.0:
+            raise ClarifyError(f"pt.lr_warmup_fraction must be in [0, 1), got {self.lr_warmup_fraction}")
+        if not (math.isfinite(self.lr_peak_multiplier) and self.lr_peak_multiplier >= 1.0):
+            raise ClarifyError(f"pt.lr_peak_multiplier must be >= 1, got {self.lr_peak_multiplier}")
+        if self.train_rounds not in ("every", "last"):
+            raise ClarifyError(f"pt.train_rounds must be every or last, got {self.train_rounds!r}")
         if self.activation not in ("relu", "gelu"):
             raise ClarifyError(f"pt.activation must be 'relu' or 'gelu', got {self.activation!r}")
         if self.bf16 not in ("off", "on", "auto"):
