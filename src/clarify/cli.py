@@ -9,9 +9,10 @@ import io
 import json
 import re
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -178,7 +179,8 @@ def _profile_in(argv: list[str]) -> str:
 def _one_line(text: str) -> str:
     """tyro's boxed error message as one line."""
     lines = [re.sub(r"[\u2500-\u257f]", " ", line).strip() for line in text.splitlines()]
-    kept = [line for line in lines if line and not line.startswith("For full helptext")]
+    # A box's inner rules (or, written to a stream that is not a terminal, its dashed ones) are no text.
+    kept = [line for line in lines if line.strip("-= ") and not line.startswith("For full helptext")]
     if len(kept) > 1 and kept[1].lower().startswith(kept[0].lower()):
         kept = kept[1:]  # the box title repeats the message's first words
     return re.sub(r"\s+", " ", " ".join(kept)).strip()
@@ -206,12 +208,10 @@ def parse_train(argv: list[str]) -> TrainArgs:
     return dataclasses.replace(args, config=with_segment_length(args.config))
 
 
-def cmd_train(argv: list[str]) -> int:
+def cmd_train(args: TrainArgs) -> int:
+    from clarify.label_app import is_human_run
     from clarify.pipeline import Run
     from clarify.report import format_summary, plot_run
-
-    args = parse_train(argv)
-    from clarify.label_app import is_human_run
 
     if is_human_run(args.out):
         raise ClarifyError(
@@ -574,14 +574,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse(argv: list[str]) -> tuple[Callable[[Any], int], Any]:
+    """The command ``argv`` names and its parsed options, nothing run yet (a bad option raises
+    ClarifyError, or exits 2 with argparse's usage)."""
+    if argv[:1] == ["train"]:  # tyro parses every option of `train` (argparse would take its --help)
+        return cmd_train, parse_train(argv[1:])
+    args = build_parser().parse_args(argv)
+    return args.func, args
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser()
     try:
-        if argv[:1] == ["train"]:  # tyro parses every option of `train` (argparse would take its --help)
-            return cmd_train(argv[1:])
-        args = parser.parse_args(argv)
-        return args.func(args)
+        command, args = parse(argv)
+        return command(args)
     except ClarifyError as exc:
         print(f"clarify: error: {exc}", file=sys.stderr)
         return 2

@@ -41,7 +41,10 @@ def _positive(section: str, **values: float) -> None:
 class TeacherConfig:
     """Scripted teacher (Section 5.1) plus the B-Pref noise family; every noise model is off by default."""
 
-    skip_rate: Annotated[float, tyro.conf.arg(aliases=("--skip-rate",))] = 0.5
+    # The alias is spelt with the delimiter `clarify train` parses with (cli.py: use_underscores): tyro
+    # converts every flag typed to that delimiter before looking it up, but stores aliases as written, so
+    # an alias "--skip-rate" could never be matched. "--skip-rate V" and "--skip-rate=V" reach this one.
+    skip_rate: Annotated[float, tyro.conf.arg(aliases=("--skip_rate",))] = 0.5
     """epsilon: no_cop when skip_rule's test against epsilon*H*r_avg holds (gap: |R0 - R1| below it, Section 5.1)."""
     skip_rule: Literal["gap", "bpref"] = "gap"
     """gap: the CLARIFY paper's skip, |R0 - R1| < epsilon*H*r_avg; bpref: B-Pref's skip, max(R0, R1) <= epsilon*H*r_avg
