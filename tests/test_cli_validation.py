@@ -210,3 +210,11 @@ def test_overrides_apply_after_the_profile_and_unknown_keys_fail():
 def test_configs_module_imports_no_torch():
     code = "import sys, clarify.configs, clarify.cli; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_one_line_joins_lines_and_cuts_at_the_limit():
+    from clarify.errors import one_line
+
+    assert one_line("a\n  b\tc ") == "a b c"
+    assert one_line("x" * 10, limit=8) == "xxxxx..." and len(one_line("y " * 400)) == 300
+    assert one_line("z" * 500, limit=None) == "z" * 500

@@ -98,3 +98,49 @@ def test_report_is_imported_only_from_above():
     for module, path in _modules().items():
         if _room(module) in BELOW and _room(module) != "report":
             assert not any(_room(t) == "report" for t in _imports(path)), module
+
+
+PRIVATE_IMPORTS_BEING_REMOVED = {
+    ("clarify.report", "clarify.sweep._cell_settings"): "report is being made to read only a run's files (issue 19)",
+    ("clarify.label_app.calibration", "clarify.label_app.service._uvicorn"): "label_app is being edited in parallel",
+}
+"""Private names one module still takes from another, each with the change that removes it; none may be added."""
+
+
+def _private_names_used(path: Path) -> set[str]:
+    """``clarify.x._name`` for every private name of another module that a file imports or reads as an attribute
+    (``from clarify.x import _name``, ``from clarify import x`` then ``x._name``)."""
+    modules_bound: dict[str, str] = {}  # local name -> clarify module
+    found = set()
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "clarify":
+            for alias in node.names:
+                if alias.name.startswith("_") and not alias.name.startswith("__"):
+                    found.add(f"{node.module}.{alias.name}")
+                modules_bound[alias.asname or alias.name] = f"{node.module}.{alias.name}"
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == "clarify":
+                    modules_bound[alias.asname or alias.name] = alias.name
+    for node in ast.walk(tree):
+        if (
+            isinstance(node, ast.Attribute)
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+            and isinstance(node.value, ast.Name)
+            and node.value.id in modules_bound
+        ):
+            found.add(f"{modules_bound[node.value.id]}.{node.attr}")
+    return found
+
+
+def test_no_module_imports_another_modules_private_name():
+    used = {
+        (module, name)
+        for module, path in _modules().items()
+        for name in _private_names_used(path)
+        if not name.startswith(module + ".")
+    }
+    assert sorted(used - set(PRIVATE_IMPORTS_BEING_REMOVED)) == []
+    assert sorted(set(PRIVATE_IMPORTS_BEING_REMOVED) - used) == [], "gone: drop it from PRIVATE_IMPORTS_BEING_REMOVED"

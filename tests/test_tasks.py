@@ -126,3 +126,13 @@ def test_rendered_frame_is_not_blank_and_upright(name, body):
     observed = np.argwhere(green)[:, 0].mean()
     assert abs(observed - expected) < size / 5, (observed, expected)
     assert abs(observed - (size - expected)) > abs(observed - expected)
+
+
+def test_feedback_zero_is_the_papers_budget_of_the_task():
+    from clarify.errors import ClarifyError
+    from clarify.tasks import feedback_budget, get_task
+
+    assert feedback_budget("hammer", 0) == get_task("hammer").paper_feedback
+    assert feedback_budget("hammer", 70) == 70
+    with pytest.raises(ClarifyError, match="unknown task 'reach'"):
+        feedback_budget("reach", 0)

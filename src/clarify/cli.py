@@ -17,7 +17,7 @@ from typing import Annotated, Any
 import tyro
 
 from clarify.configs import PROFILES, ProfileName, RunConfig, resolve, with_segment_length
-from clarify.errors import ClarifyError
+from clarify.errors import ClarifyError, one_line
 
 
 def _print_json(payload: dict) -> None:
@@ -176,14 +176,14 @@ def _profile_in(argv: list[str]) -> str:
     return "paper"
 
 
-def _one_line(text: str) -> str:
+def _tyro_message(text: str) -> str:
     """tyro's boxed error message as one line."""
     lines = [re.sub(r"[\u2500-\u257f]", " ", line).strip() for line in text.splitlines()]
     # A box's inner rules (or, written to a stream that is not a terminal, its dashed ones) are no text.
     kept = [line for line in lines if line.strip("-= ") and not line.startswith("For full helptext")]
     if len(kept) > 1 and kept[1].lower().startswith(kept[0].lower()):
         kept = kept[1:]  # the box title repeats the message's first words
-    return re.sub(r"\s+", " ", " ".join(kept)).strip()
+    return one_line(" ".join(kept), limit=None)
 
 
 def parse_train(argv: list[str]) -> TrainArgs:
@@ -203,7 +203,7 @@ def parse_train(argv: list[str]) -> TrainArgs:
             args = tyro.cli(TrainArgs, args=argv, default=default, prog="clarify train", use_underscores=True)
     except SystemExit as exc:
         if exc.code:
-            raise ClarifyError(_one_line(errors.getvalue()) or "invalid options") from None
+            raise ClarifyError(_tyro_message(errors.getvalue()) or "invalid options") from None
         raise
     return dataclasses.replace(args, config=with_segment_length(args.config))
 

@@ -6,3 +6,9 @@ class ClarifyError(Exception):
 
     The CLI prints ``str(error)`` on one line and exits with status 2.
     """
+
+
+def one_line(text: object, limit: int | None = 300) -> str:
+    """``text`` with every run of whitespace (newlines too) as one space, cut to ``limit`` characters (None: uncut)."""
+    text = " ".join(str(text).split())
+    return text if limit is None or len(text) <= limit else text[: limit - 3] + "..."

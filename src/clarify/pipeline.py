@@ -41,7 +41,7 @@ from clarify.runs import RunDir, file_digest, save_npz, save_torch
 from clarify.seeds import Seeds
 from clarify.selection.diagnostics import round_diagnostics
 from clarify.selection.types import SelectionContext
-from clarify.tasks import get_task
+from clarify.tasks import feedback_budget, get_task
 
 LOOP_CHECKPOINT = "loop.pt"
 MODELS_CHECKPOINT = "models.pt"
@@ -105,7 +105,7 @@ class Run:
                 f"but the run asks for {self.spec.name!r}"
             )
         self.dir = RunDir(out_dir)
-        self.budget = config.feedback or self.spec.paper_feedback
+        self.budget = feedback_budget(config.task, config.feedback)
         self.seeds = Seeds(config.seed)
         self.view = self.dataset.view()
         self.segments = SegmentIndex.of(self.view, config.segment_length)

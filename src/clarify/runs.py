@@ -32,7 +32,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, Self
 
-from clarify.errors import ClarifyError
+from clarify.errors import ClarifyError, one_line
 
 PathLike = str | os.PathLike
 
@@ -41,14 +41,9 @@ PathLike = str | os.PathLike
 # --------------------------------------------------------------------------------------------------
 
 
-def _one_line(text: str, limit: int = 200) -> str:
-    text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def os_error(path: PathLike, error: OSError) -> ClarifyError:
     """``error`` as a one-line ClarifyError naming ``path`` (e.g. ``out/loop.pt: No space left on device``)."""
-    return ClarifyError(f"{path}: {_one_line(error.strerror or str(error) or type(error).__name__)}")
+    return ClarifyError(f"{path}: {one_line(error.strerror or str(error) or type(error).__name__, 200)}")
 
 
 def temp_path(path: PathLike) -> Path:
@@ -278,7 +273,7 @@ def check_writable(path: PathLike, *, directory: bool = True, need_bytes: int = 
             with contextlib.suppress(OSError):
                 os.rmdir(level)
         if isinstance(error, OSError):
-            raise ClarifyError(f"{path}: not writable ({_one_line(error.strerror or str(error))})") from None
+            raise ClarifyError(f"{path}: not writable ({one_line(error.strerror or str(error), 200)})") from None
         raise
     return path
 
@@ -354,7 +349,7 @@ class RunLock:
         holder = {
             "pid": os.getpid(),
             "host": socket.gethostname(),
-            "command": _one_line(shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "?", 120),
+            "command": one_line(shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else "?", 120),
             "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         }
         try:

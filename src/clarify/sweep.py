@@ -46,6 +46,7 @@ from typing import Any
 
 from clarify.configs import PROFILES, RunConfig, as_dict, resolve
 from clarify.errors import ClarifyError
+from clarify.errors import one_line as _one_line
 from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, jsonable, read_json, write_json
 
 SWEEP_FILE = "sweep.json"
@@ -483,10 +484,10 @@ def check_composition(config: RunConfig) -> None:
     ``selection.selector`` exists and gets the embedding it reads. (The rest fails in the cell itself.)"""
     from clarify.methods import get_method
     from clarify.selection import make_selector
-    from clarify.tasks import get_task
+    from clarify.tasks import feedback_budget
 
     method = get_method(config.method)
-    budget = config.feedback or get_task(config.task).paper_feedback
+    budget = feedback_budget(config.task, config.feedback)
     if _asks_queries(config.method) and budget < config.query_batch:
         raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} "
                            "queries")
@@ -695,11 +696,6 @@ def ensure_dataset(data: dict, path: str) -> dict:
     finally:
         lock.release()
     return {"generated": True, "seconds": time.time() - start}
-
-
-def _one_line(text: str, limit: int = 300) -> str:
-    text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def execute_cell(cell: dict, root: str, threads: int | None = None) -> dict:
@@ -960,9 +956,9 @@ def _finished_state(root: Path, cell: Cell) -> str | None:
     if not run.config.is_file():
         return f"{run.root}: has summary.json but no config.json"
     payload = as_dict(cell.config())
-    from clarify.tasks import get_task
+    from clarify.tasks import feedback_budget
 
-    payload["feedback"] = payload["feedback"] or get_task(cell.task).paper_feedback
+    payload["feedback"] = feedback_budget(cell.task, payload["feedback"])
     try:
         changed = run.config_differences(payload, ignore=(*DEFAULT_IGNORE, "dataset", "dataset_sha256"))
     except ClarifyError as error:

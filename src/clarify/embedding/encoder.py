@@ -33,7 +33,7 @@ from torch import nn
 
 from clarify.configs import EncoderConfig
 from clarify.nets.transformer import (  # noqa: F401 (dropout_multiplier re-exported for tests)
-    _ACTIVATIONS,
+    ACTIVATIONS,
     TransformerBlock,
     dropout,
     dropout_multiplier,

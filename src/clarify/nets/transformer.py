@@ -27,7 +27,7 @@ from torch import nn
 
 from clarify.nets.precision import cpu_bf16_support  # the project's one bf16 probe, re-exported here
 
-_ACTIVATIONS = {"relu": F.relu, "gelu": lambda x, inplace=False: F.gelu(x)}
+ACTIVATIONS = {"relu": F.relu, "gelu": lambda x, inplace=False: F.gelu(x)}
 """Feed-forward activations by config name (each accepts ``inplace``)."""
 
 
@@ -70,7 +70,7 @@ class TransformerBlock(nn.Module):
 
     ``width`` is the model width (split over ``n_heads``), ``ffn_dim`` the feed-forward width,
     ``dropout`` the rate on attention probabilities and both residual branches, ``activation`` a
-    key of ``_ACTIVATIONS`` and ``causal`` whether position t attends only to positions <= t.
+    key of ``ACTIVATIONS`` and ``causal`` whether position t attends only to positions <= t.
     """
 
     def __init__(self, width: int, n_heads: int, ffn_dim: int, dropout: float, activation: str, causal: bool):
@@ -81,7 +81,7 @@ class TransformerBlock(nn.Module):
         self.head_dim = width // n_heads
         self.causal = causal
         self.p = dropout
-        self.act = _ACTIVATIONS[activation]
+        self.act = ACTIVATIONS[activation]
         self.ln_attn = nn.LayerNorm(width)
         self.qkv = nn.Linear(width, 3 * width)
         self.attn_out = nn.Linear(width, width)

@@ -88,3 +88,9 @@ def get_task(name: str) -> TaskSpec:
     if key not in TASKS:
         raise ClarifyError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
     return TASKS[key]
+
+
+def feedback_budget(task: str, feedback: int) -> int:
+    """N_total of a run: ``feedback`` (``RunConfig.feedback``), where 0 means the task's budget in the paper's
+    Table 8."""
+    return feedback or get_task(task).paper_feedback
