@@ -151,7 +151,7 @@ def test_train_help_lists_every_knob(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     text = capsys.readouterr().out
-    for flag in ("--skip-rate", "--feedback", "--reward.lr", "--iql.num_updates", "--encoder.", "--selection.n_bins",
+    for flag in ("--skip_rate", "--feedback", "--reward.lr", "--iql.num_updates", "--encoder.", "--selection.n_bins",
                  "--teacher.mistake_prob", "--encoder.n_init_steps"):
         assert flag in text, flag
     assert "default: 0.0003" in text
