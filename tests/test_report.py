@@ -149,3 +149,22 @@ def test_a_finished_run_without_a_value_is_not_a_zero(tmp_path):
     table = write_report(tmp_path).tables[0].markdown()
     assert row(table, "mr") == ["n/a (1 finished without a value)"]
     assert row(table, "oprl") == ["0.00"]  # the only value: nothing to rank it against
+
+
+def test_runs_of_the_same_seed_are_never_dropped_silently(tmp_path, capsys):
+    """The same grid run twice under one parent (other data): every run is shown or named, and mixed data flagged."""
+    for grid, data, scores in (("first", "sha-a", (10.0, 20.0)), ("second", "sha-b", (70.0, 90.0))):
+        for seed, score in enumerate(scores):
+            run = fake_run(tmp_path / grid / f"mr-{seed}", method="mr", seed=seed, score=score)
+            config = json.loads((run / "config.json").read_text())
+            (run / "config.json").write_text(json.dumps(config | {"dataset_sha256": data}))
+    assert main(["report", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    table1 = captured.out.split("### Table 3")[0]
+    assert row(table1, "mr") == ["15.00 ± 5.00 (2 datasets)"]  # the first grid's seeds, flagged as mixed data
+    for seed in (0, 1):
+        dropped, kept = tmp_path / "second" / f"mr-{seed}", tmp_path / "first" / f"mr-{seed}"
+        line = (f"left out: `{dropped}` (finished, seed {seed} (a different dataset)): "
+                f"the cell shows `{kept}` (finished) for that seed")
+        assert f"- {line}" in table1
+        assert captured.err.count(f"clarify: warning: {line}\n") == 1  # once, though Tables 1 and 3 both leave it out

@@ -383,6 +383,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     print(report.markdown)
     for path in report.files:
         print(f"wrote {path}")
+    for warning in report.warnings:
+        print(f"clarify: warning: {warning}", file=sys.stderr)
     return 0
 
 

@@ -451,9 +451,11 @@ class CellStats:
     failed: int
     unfinished: int
     datasets: int
-    """Distinct dataset digests among the finished runs (> 1: the cell pools different data)."""
+    """Distinct dataset digests among the cell's finished runs, shown or left out (> 1: different data)."""
     no_value: int = 0
     """Finished runs without this value (e.g. a policy that was never evaluated)."""
+    left_out: list[tuple[RunRecord, RunRecord]] = field(default_factory=list)
+    """(run left out, run shown instead) for each run whose seed another run of the cell already has."""
 
     @property
     def mean(self) -> float | None:
@@ -499,17 +501,32 @@ class CellStats:
 def _stats(records: list[RunRecord], key: str) -> CellStats:
     by_seed: dict[int, RunRecord] = {}
     rank = {"finished": 0, "unfinished": 1, "failed": 2, "missing": 3}
-    for record in records:  # one run per seed: a finished copy wins over a failed one
+    for record in records:  # one run per seed: a finished copy wins over a failed one, else the first found
         if record.seed not in by_seed or rank[record.status] < rank[by_seed[record.seed].status]:
             by_seed[record.seed] = record
     chosen = list(by_seed.values())
+    shown = {id(r) for r in chosen}
+    # A sweep cell nobody ran is no run: only runs found on disk must be accounted for.
+    left_out = [(r, by_seed[r.seed]) for r in records if id(r) not in shown and r.status != "missing"]
     values = [v for r in chosen if r.status == "finished" and (v := r.value(key)) is not None]
     return CellStats(
         values=values, seeds=len(chosen), failed=sum(r.status == "failed" for r in chosen),
         unfinished=sum(r.status == "unfinished" for r in chosen),
-        datasets=len({r.dataset_sha256 for r in chosen if r.status == "finished" and r.dataset_sha256}),
+        datasets=len({r.dataset_sha256 for r in records if r.status == "finished" and r.dataset_sha256}),
         no_value=sum(r.status == "finished" and r.value(key) is None for r in chosen),
+        left_out=left_out,
     )
+
+
+def _left_out_notes(cells: Iterable[CellStats]) -> list[str]:
+    """One line per run a table cell does not show because another run of the cell has its seed."""
+    notes = []
+    for stats in cells:
+        for dropped, kept in stats.left_out:
+            data = "" if dropped.dataset_sha256 == kept.dataset_sha256 else " (a different dataset)"
+            notes.append(f"- left out: `{dropped.path}` ({dropped.status}, seed {dropped.seed}{data}): "
+                         f"the cell shows `{kept.path}` ({kept.status}) for that seed")
+    return notes
 
 
 @dataclass
@@ -520,14 +537,16 @@ class Table:
     rows: list[list[str]]
     csv_rows: list[dict]
     notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    """Runs found that the table does not show, one line each (also listed under the table)."""
 
     def markdown(self) -> str:
         lines = [f"### {self.title}", ""]
         lines.append("| " + " | ".join(self.header) + " |")
         lines.append("|" + "|".join("---" if i < 2 else "---:" for i in range(len(self.header))) + "|")
         lines += ["| " + " | ".join(row) + " |" for row in self.rows]
-        if self.notes:
-            lines += ["", *self.notes]
+        if self.notes or self.warnings:
+            lines += ["", *self.notes, *self.warnings]
         return "\n".join(lines) + "\n"
 
     def csv(self) -> str:
@@ -601,10 +620,12 @@ def _grid_table(
     header = ["Skip rate", "Algorithm", *tasks]
     rows, csv_rows = [], []
     digits = _digits(records, key)
+    shown: list[CellStats] = []
     for skip, group in blocks:
         row_keys = sorted({(r.method, r.variant) for r in group}, key=lambda mv: (_method_order(mv[0]), mv[1]))
         cells = {(mv, t): _stats([r for r in group if (r.method, r.variant) == mv and r.task == t], key)
                  for mv in row_keys for t in tasks}
+        shown += cells.values()
         asked = max((c.seeds for c in cells.values()), default=0)
         texts = {}
         for mv in row_keys:
@@ -642,7 +663,7 @@ def _grid_table(
     elsewhere = sum(r.budget != budgets[r.task] for r in asking)
     if elsewhere:
         notes.append(f"Not in this table: {elsewhere} run(s) at other budgets (Table 2 compares budgets).")
-    return Table(name, title, header, rows, csv_rows, notes)
+    return Table(name, title, header, rows, csv_rows, notes, _left_out_notes(shown))
 
 
 def _task_order(task: str) -> tuple[int, str]:
@@ -708,7 +729,7 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
                              "paper_std": reference[1] if reference else None})
         rows.append(row)
     return Table("table2", "Table 2: policy performance by number of queries", header, rows, csv_rows,
-                 ["Mean ± std over seeds of the last-5-evaluation mean."])
+                 ["Mean ± std over seeds of the last-5-evaluation mean."], _left_out_notes(cells.values()))
 
 
 def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool, axis: Callable[[RunRecord], Any],
@@ -742,7 +763,8 @@ def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool
                              "paper_mean": ref[0] if ref else None, "paper_std": ref[1] if ref else None})
         rows.append(row)
     return Table(name, title, ["Variant", "", *tasks], rows, csv_rows,
-                 ["CLARIFY at skip rate 0.5; mean ± std over seeds of the last-5-evaluation mean."])
+                 ["CLARIFY at skip rate 0.5; mean ± std over seeds of the last-5-evaluation mean."],
+                 _left_out_notes(cells.values()))
 
 
 def _selector(record: RunRecord) -> str:
@@ -824,6 +846,11 @@ class Report:
     @property
     def markdown(self) -> str:
         return "\n".join(t.markdown() for t in self.tables)
+
+    @property
+    def warnings(self) -> list[str]:
+        """Every table's left-out runs, each once."""
+        return list(dict.fromkeys(w.removeprefix("- ") for t in self.tables for w in t.warnings))
 
 
 def write_report(root: str | Path, out: str | Path | None = None, paper: bool = False) -> Report:
