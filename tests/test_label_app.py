@@ -602,3 +602,127 @@ def test_a_calibration_session_serves_every_pair_once_per_labeler_and_writes_res
     with pytest.raises(ClarifyError, match="belongs to another segment_length"):
         calibration.open_calibration("dial-turn", path, tmp_path / "cal", segment_length=H + 1, pairs_per_rd=2,
                                      renderer=fake_video)
+
+
+# -- a refused label command leaves nothing behind ----------------------------------------------
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` and its bytes (a folder as None)."""
+    return {str(p.relative_to(folder)): None if p.is_dir() else p.read_bytes() for p in sorted(folder.rglob("*"))}
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def scripted_run(dataset, tmp_path_factory):
+    """A finished run of the scripted teacher (``clarify train``)."""
+    from clarify.pipeline import Run
+
+    run_dir = tmp_path_factory.mktemp("scripted") / "run"
+    Run(config(), dataset[0], run_dir, progress=False, profile="smoke").execute()
+    return run_dir
+
+
+def no_server(monkeypatch):
+    """Make starting the web server a test failure (a refused command must never get that far)."""
+    from clarify.label_app import service
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the server was started")
+
+    monkeypatch.setattr(service, "_uvicorn", refuse)
+
+
+def test_label_serve_on_a_scripted_run_is_refused_and_leaves_it_as_it_was(scripted_run, monkeypatch, capsys):
+    from clarify.cli import main
+
+    no_server(monkeypatch)
+    before = snapshot(scripted_run)
+    assert main(["label", "serve", "--run", str(scripted_run), "--port", str(free_port())]) == 2
+    error = capsys.readouterr().err
+    assert error.strip() == (f"clarify: error: {scripted_run} holds a finished run of the scripted teacher "
+                             f"(summary.json, no labels.sqlite); start a human run in a new --run folder")
+    assert snapshot(scripted_run) == before  # no labels.sqlite, no tensorboard file, no "resume" record
+
+
+def test_label_serve_on_a_scripted_run_in_progress_is_refused(dataset, tmp_path, monkeypatch):
+    from clarify.pipeline import Run
+
+    run = Run(config(), dataset[0], tmp_path / "run", progress=False, profile="smoke")
+    with run.dir.lock():
+        run.open()
+        run.answer(run.scripted_teacher.label(run.pending()))  # one batch of the scripted teacher, then a kill
+        run._writer.close()
+    before = snapshot(tmp_path / "run")
+    with pytest.raises(ClarifyError, match=r"holds a run with 3 labels of the scripted teacher \(no labels.sqlite\)"):
+        with open_session(tmp_path / "run", dataset):
+            pass
+    assert snapshot(tmp_path / "run") == before
+
+
+def calibration_dataset(tmp_path):
+    ds = synthetic_dataset(episodes=4, length=200, seed=5)
+    n = len(ds)
+    ds.qpos, ds.qvel, ds.variation = np.zeros((n, 10)), np.zeros((n, 10)), np.zeros(n, np.int16)
+    return save_dataset(ds, tmp_path / "d.h5")
+
+
+def test_label_calibrate_into_a_run_directory_is_refused_before_the_server_starts(scripted_run, tmp_path,
+                                                                                 monkeypatch, capsys):
+    from clarify.cli import main
+
+    no_server(monkeypatch)
+    before = snapshot(scripted_run)
+    path = calibration_dataset(tmp_path)
+    assert main(["label", "calibrate", "--task", "dial-turn", "--dataset", str(path), "--out", str(scripted_run),
+                 "--segment-length", str(H), "--port", str(free_port())]) == 2
+    assert capsys.readouterr().err.strip() == (f"clarify: error: {scripted_run} holds a run or a sweep (config.json): "
+                                               "a calibration needs a folder of its own")
+    assert snapshot(scripted_run) == before
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--seed", "-1", "--seed must be in [0, 2**32), got -1"),
+    ("--seed", str(2**32), f"--seed must be in [0, 2**32), got {2**32}"),
+    ("--video-size", "8", "--video-size must be in [16, 480] pixels, got 8"),
+    ("--pairs-per-rd", "0", "--pairs-per-rd must be >= 1, got 0"),
+])
+def test_a_bad_calibrate_option_is_one_line_and_creates_nothing(tmp_path, monkeypatch, capsys, option, value,
+                                                                 message):
+    from clarify.cli import main
+
+    no_server(monkeypatch)
+    path = calibration_dataset(tmp_path)
+    out = tmp_path / "cal"
+    argv = ["label", "calibrate", "--task", "dial-turn", "--dataset", str(path), "--out", str(out),
+            "--segment-length", str(H), "--port", str(free_port()), option, value]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"clarify: error: {message}\n"
+    assert not out.exists()
+
+
+def test_label_serve_refuses_a_busy_port_and_a_bad_video_size_before_writing(dataset, tmp_path, monkeypatch, capsys):
+    import socket
+
+    from clarify.cli import main
+
+    no_server(monkeypatch)
+    new_run = ["label", "serve", "--run", str(tmp_path / "run"), "--task", "dial-turn", "--method", "mr",
+               "--dataset", str(dataset[0]), "--profile", "smoke"]
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert main([*new_run, "--port", str(port)]) == 2
+    assert capsys.readouterr().err.startswith(f"clarify: error: cannot listen on 127.0.0.1:{port} (")
+    assert main([*new_run, "--port", str(free_port()), "--video-size", "1000"]) == 2
+    assert capsys.readouterr().err == "clarify: error: --video-size must be in [16, 480] pixels, got 1000\n"
+    assert main([*new_run, "--port", str(free_port())]) == 2  # the synthetic data has no simulator states
+    assert capsys.readouterr().err == (f"clarify: error: {dataset[0]}: has no recorded simulator states, "
+                                       "so its segments cannot be shown\n")
+    assert not (tmp_path / "run").exists()

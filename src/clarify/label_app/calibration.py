@@ -199,9 +199,10 @@ def calibrate(
 ) -> None:
     """Serve a calibration in ``out`` (created, or resumed with the same pairs) until interrupted."""
     from clarify.label_app.app import LOOPBACK_HOSTS, create_app
-    from clarify.label_app.service import _uvicorn, check_bind, is_loopback
+    from clarify.label_app.service import _uvicorn, check_bind, check_listen, is_loopback
 
     check_bind(host, port, token)
+    check_listen(host, port)
     session, lock = open_calibration(task, dataset, out, segment_length=segment_length, pairs_per_rd=pairs_per_rd,
                                      seed=seed, video_size=video_size, renderer=renderer)
     try:
@@ -216,34 +217,47 @@ def calibrate(
 def open_calibration(task: str, dataset: str | Path, out: str | Path, *, segment_length: int = PAPER_SEGMENT_LENGTH,
                      pairs_per_rd: int = PAIRS_PER_RD, seed: int = 0, video_size: int = DEFAULT_SIZE,
                      renderer: Renderer | None = None) -> tuple[Any, Any]:
-    """The calibration session in ``out`` (locked: returns the session and the held lock)."""
+    """The calibration session in ``out`` (locked: returns the session and the held lock).
+
+    Everything is checked, and a new calibration's pairs drawn, before anything is written.
+    """
+    from clarify.configs import SEED_LIMIT
     from clarify.data.io import load_dataset
-    from clarify.label_app.service import VIDEOS
+    from clarify.label_app.service import VIDEOS, check_renderable, check_video_size
     from clarify.label_app.session import CalibrationSession
     from clarify.runs import RunLock, check_writable
 
     spec = get_task(task)
     if pairs_per_rd < 1:
-        raise ClarifyError(f"pairs per RD must be >= 1, got {pairs_per_rd}")
+        raise ClarifyError(f"--pairs-per-rd must be >= 1, got {pairs_per_rd}")
     if segment_length < 1:
-        raise ClarifyError(f"segment length must be >= 1, got {segment_length}")
+        raise ClarifyError(f"--segment-length must be >= 1, got {segment_length}")
+    if not 0 <= seed < SEED_LIMIT:
+        raise ClarifyError(f"--seed must be in [0, 2**32), got {seed}")
+    check_video_size(video_size)
+    out = Path(out)
+    _check_not_a_run(out)
     dataset_path = Path(dataset)
     data: OfflineDataset = load_dataset(dataset_path)
     if data.task != spec.name:
         raise ClarifyError(f"{dataset_path}: dataset is for task {data.task!r}, not {spec.name!r}")
-    if data.qpos is None:
-        raise ClarifyError(f"{dataset_path}: has no recorded simulator states, so its segments cannot be shown")
-    out = check_writable(Path(out))
+    if renderer is None:
+        check_renderable(data, dataset_path)
+    segments = SegmentIndex.of(data, segment_length)
+    rds = return_differences(spec.name, segment_length)
+    identity = {"dataset_sha256": file_digest(dataset_path), "task": spec.name,
+                "segment_length": str(segment_length), "pairs_per_rd": str(pairs_per_rd), "seed": str(seed)}
+
+    def draw() -> tuple[np.ndarray, list[dict]]:
+        return draw_pairs(segments, data.rewards, rds, pairs_per_rd, np.random.default_rng(seed))
+
+    fresh = None if (out / LabelStore.FILE).exists() else draw()
+    out = check_writable(out)
     lock = RunLock(out).acquire()
     try:
-        segments = SegmentIndex.of(data, segment_length)
-        rds = return_differences(spec.name, segment_length)
-        identity = {"dataset_sha256": file_digest(dataset_path), "task": spec.name,
-                    "segment_length": str(segment_length), "pairs_per_rd": str(pairs_per_rd), "seed": str(seed)}
         store = LabelStore(out / LabelStore.FILE, "calibrate", identity)
         if not store.batches():
-            pairs, infos = draw_pairs(segments, data.rewards, rds, pairs_per_rd, np.random.default_rng(seed))
-            store.add_batch(0, pairs, infos)
+            store.add_batch(0, *(fresh or draw()))
         scale = segment_length * data.r_avg
 
         def finish(labeler: str) -> dict:
@@ -263,3 +277,14 @@ def open_calibration(task: str, dataset: str | Path, out: str | Path, *, segment
     except BaseException:
         lock.release()
         raise
+
+
+RUN_FILES = ("config.json", "summary.json", "error.json", "sweep.json")
+"""Files that make a folder a run directory, a sweep cell or a sweep: no place for a calibration."""
+
+
+def _check_not_a_run(out: Path) -> None:
+    """A calibration's database in a run directory would make it a human run (``clarify train`` refuses it)."""
+    for name in RUN_FILES:
+        if (out / name).exists():
+            raise ClarifyError(f"{out} holds a run or a sweep ({name}): a calibration needs a folder of its own")

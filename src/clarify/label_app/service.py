@@ -57,6 +57,35 @@ def check_bind(host: str, port: int, token: str | None) -> None:
                            "(e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")
 
 
+def check_listen(host: str, port: int) -> None:
+    """The server could listen on ``host:port`` now (checked before anything is written, not held)."""
+    import socket
+
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except (OSError, UnicodeError) as error:
+        raise ClarifyError(f"cannot listen on {host}: {getattr(error, 'strerror', None) or error}") from None
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn's own socket
+        try:
+            probe.bind(address)
+        except OSError as error:
+            raise ClarifyError(f"cannot listen on {host}:{port} ({error.strerror or error}); "
+                               "pass another --port") from None
+
+
+def check_video_size(size: int) -> None:
+    from clarify.data.render import MAX_SIZE, MIN_SIZE
+
+    if not MIN_SIZE <= size <= MAX_SIZE:
+        raise ClarifyError(f"--video-size must be in [{MIN_SIZE}, {MAX_SIZE}] pixels, got {size}")
+
+
+def check_renderable(dataset: Any, path: str | Path) -> None:
+    if dataset.qpos is None:
+        raise ClarifyError(f"{path}: has no recorded simulator states, so its segments cannot be shown")
+
+
 def store_path(run_dir: str | Path) -> Path:
     return Path(run_dir) / LabelStore.FILE
 
@@ -80,6 +109,24 @@ def _open_run(run_dir: Path, config: RunConfig | None, dataset: str | Path | Non
         raise ClarifyError(f"{run_dir} holds no run yet (no config.json): give the task, method and dataset "
                            "to start one")
     return Run(config, dataset, run_dir, teacher=HumanTeacher(), progress=progress, profile=profile)
+
+
+def _check_labelled_here(run: Any) -> None:
+    """A run directory without ``labels.sqlite`` that holds labels or a summary was labelled by the scripted
+    teacher: it cannot become a human run (a database beside it would make ``clarify train`` refuse it)."""
+    from clarify.pipeline import LOOP_CHECKPOINT
+
+    root = run.dir.root
+    if is_human_run(root):
+        return
+    if run.dir.summary.is_file():
+        raise ClarifyError(f"{root} holds a finished run of the scripted teacher (summary.json, no "
+                           f"{LabelStore.FILE}); start a human run in a new --run folder")
+    progress = run.dir.load_checkpoint(LOOP_CHECKPOINT)
+    labels = len(progress["buffer"]["label"]) if isinstance(progress, dict) else 0
+    if labels:
+        raise ClarifyError(f"{root} holds a run with {labels} labels of the scripted teacher (no "
+                           f"{LabelStore.FILE}); start a human run in a new --run folder")
 
 
 def _url(host: str, port: int, token: str | None) -> str:
@@ -109,9 +156,14 @@ def run_session(
     while the ``with`` block runs (a second server, or a ``clarify train`` on it, is refused)."""
     from clarify.label_app.session import RunSession
 
+    check_video_size(video_size)
     run = _open_run(Path(run_dir), config, dataset, profile)
+    _check_labelled_here(run)
+    if renderer is None:
+        check_renderable(run.dataset, run.dataset_path)
     with run.dir.lock():
-        run.open()
+        _check_labelled_here(run)  # again: a scripted run may have written between the check and the lock
+        run.open()  # the first write
         try:
             digest = run.dir.read_config()["dataset_sha256"]
             store = LabelStore(store_path(run.dir.root), "run", {"dataset_sha256": digest})
@@ -152,6 +204,7 @@ def serve(
     from clarify.label_app.app import LOOPBACK_HOSTS, create_app
 
     check_bind(host, port, token)
+    check_listen(host, port)
     with run_session(run_dir, config, dataset, profile, video_size, renderer) as session:
         app = create_app(session, token, LOOPBACK_HOSTS if is_loopback(host) and token is None else None)
         _uvicorn(app, host, port, token, log_level)
