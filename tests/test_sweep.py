@@ -96,12 +96,39 @@ def test_a_bad_grid_fails_in_one_line_and_writes_nothing(tmp_path, capsys, optio
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--seeds", "0-1000"], "--seeds: 1,001 seeds, more than the limit of 1,000 seeds per sweep"),
+        # Counted, never built: on a range this size the list alone is a MemoryError.
+        (["--seeds", "0-99999999999999"], "--seeds: 100,000,000,000,000 seeds, more than the limit of 1,000 seeds "
+                                          "per sweep"),
+        (["--seeds", "0", "--feedback", "100-99999999999999"],
+         "--feedback: 99,999,999,999,900 values, more than the limit of 10,000 values per sweep"),
+        (["--seeds", "0-999", "--tasks", "dial-turn,hammer,sweep-into", "--skip-rates", "0.5,0.7"],
+         "the grid has 12,000 cells, more than the limit of 10,000 cells per sweep; split it into several sweeps"),
+    ],
+)
+def test_a_grid_too_large_is_one_line_before_it_is_expanded(tmp_path, capsys, options, message):
+    out = tmp_path / "sweep"
+    axes = {"--tasks": "dial-turn", "--methods": "mr,oprl", "--seeds": "0", "--skip-rates": "0.5"}
+    for flag, value in zip(options[::2], options[1::2]):
+        axes[flag] = value
+    argv = ["sweep", *[part for item in axes.items() for part in item], "--profile", "smoke", "--dry-run",
+            "--out", str(out)]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"clarify: error: {message}\n"
+    assert not out.exists()
+
+
 def test_parsers():
     assert parse_list("0-2,5", "--seeds", int) == [0, 1, 2, 5]
     assert parse_set("encoder.use_quad_loss=True,false") == ("encoder.use_quad_loss", [True, False])
     assert parse_set("teacher.rationality=none,2") == ("teacher.rationality", [None, 2.0])
     with pytest.raises(ClarifyError, match="given more than once"):
         parse_list("1,1", "--seeds", int)
+    with pytest.raises(ClarifyError, match=r"^--seeds: 3, 4 given more than once$"):
+        parse_list("0-5,4,3", "--seeds", int)
     with pytest.raises(ClarifyError, match="not one of"):
         parse_set("iql.actor=stochastic")
 

@@ -26,6 +26,7 @@ ablation switch reads ``dial-turn/clarify/eps0.5_use_amb_loss=false/seed0``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import datetime
@@ -54,6 +55,11 @@ ERROR_FILE = "error.json"
 DATA_DIR = "data"
 SWEEP_FORMAT = 1
 
+MAX_SEEDS = 1_000
+"""Seeds one sweep may ask for (the paper runs 6)."""
+MAX_CELLS = 10_000
+"""Cells one sweep may hold (the paper's Table 1 grid is 702); a larger study is several sweeps."""
+
 # Settings with an option of their own in ``clarify sweep``; --set may not name them.
 OWN_OPTIONS = {"task": "--tasks", "method": "--methods", "seed": "--seeds", "feedback": "--feedback",
                "teacher.skip_rate": "--skip-rates"}
@@ -64,24 +70,32 @@ OWN_OPTIONS = {"task": "--tasks", "method": "--methods", "seed": "--seeds", "fee
 # --------------------------------------------------------------------------------------------------
 
 
-def parse_list(text: str, what: str, convert: Callable[[str], Any] = str) -> list:
-    """``"a,b,c"`` as a list (``convert`` applied to each item); ``"0-5"`` is a range for integers."""
+def parse_list(text: str, what: str, convert: Callable[[str], Any] = str, limit: int = MAX_CELLS,
+               unit: str = "values") -> list:
+    """``"a,b,c"`` as a list (``convert`` applied to each item); ``"0-5"`` is a range for integers.
+
+    More than ``limit`` values is a one-line ClarifyError, raised before a range is expanded.
+    """
     items = [item.strip() for item in str(text).split(",") if item.strip()]
     if not items:
         raise ClarifyError(f"{what}: empty list")
-    values: list = []
+    parts: list[range | Any] = []
     for item in items:
         if convert is int and re.fullmatch(r"\d+-\d+", item):
             low, high = map(int, item.split("-"))
             if high < low:
                 raise ClarifyError(f"{what}: empty range {item!r}")
-            values.extend(range(low, high + 1))
+            parts.append(range(low, high + 1))
             continue
         try:
-            values.append(convert(item))
+            parts.append(convert(item))
         except ValueError:
             raise ClarifyError(f"{what}: {item!r} is not a valid {convert.__name__}") from None
-    duplicates = sorted({str(v) for v in values if values.count(v) > 1})
+    count = sum(len(p) if isinstance(p, range) else 1 for p in parts)
+    if count > limit:
+        raise ClarifyError(f"{what}: {count:,} {unit}, more than the limit of {limit:,} {unit} per sweep")
+    values = [v for p in parts for v in (p if isinstance(p, range) else (p,))]
+    duplicates = sorted(str(v) for v, n in collections.Counter(values).items() if n > 1)
     if duplicates:
         raise ClarifyError(f"{what}: {', '.join(duplicates)} given more than once")
     return values
@@ -398,7 +412,7 @@ def build_grid(
     if methods is not None:
         axes["methods"] = parse_list(methods, "--methods")
     if seeds is not None:
-        axes["seeds"] = parse_list(seeds, "--seeds", int)
+        axes["seeds"] = parse_list(seeds, "--seeds", int, limit=MAX_SEEDS, unit="seeds")
     if skip_rates is not None:
         axes["skip_rates"] = parse_list(skip_rates, "--skip-rates", float)
     if feedback is not None:
@@ -458,6 +472,7 @@ def build_grid(
             from clarify.methods import get_method
 
             get_method(method)
+    check_size(blocks)
     cells = expand(blocks)
     for cell in cells:
         check_cell(cell)
@@ -465,6 +480,29 @@ def build_grid(
     if queryless and any(len(b.skip_rates) > 1 or len(b.feedback) > 1 for b in blocks):
         notes.append(f"{', '.join(queryless)} asks no queries: one cell per seed, at the first skip rate and budget")
     return Grid(blocks, preset, cells, notes)
+
+
+def grid_size(blocks: Iterable[Block]) -> int:
+    """How many cells ``expand(blocks)`` makes at most (exactly, for blocks that do not overlap), without
+    expanding them."""
+    total = 0
+    for block in blocks:
+        combos = math.prod(len(values) for values in block.sets.values())
+        per_task = sum(len(block.skip_rates) * len(block.feedback) if _asks_queries(m) else 1 for m in block.methods)
+        total += len(block.tasks) * per_task * len(block.profiles) * combos * len(block.seeds)
+    return total
+
+
+def check_size(blocks: Iterable[Block]) -> None:
+    """A grid over :data:`MAX_SEEDS` seeds or :data:`MAX_CELLS` cells is one ClarifyError line, before expansion."""
+    blocks = list(blocks)
+    seeds = len({seed for block in blocks for seed in block.seeds})
+    if seeds > MAX_SEEDS:
+        raise ClarifyError(f"--seeds: {seeds:,} seeds, more than the limit of {MAX_SEEDS:,} seeds per sweep")
+    cells = grid_size(blocks)
+    if cells > MAX_CELLS:
+        raise ClarifyError(f"the grid has {cells:,} cells, more than the limit of {MAX_CELLS:,} cells per sweep; "
+                           "split it into several sweeps")
 
 
 def check_cell(cell: Cell) -> RunConfig:
@@ -565,6 +603,7 @@ def extend_grid(root: Path, grid: Grid) -> Grid:
     except TypeError as exc:
         raise ClarifyError(f"{root / SWEEP_FILE}: its blocks cannot be read ({exc})") from None
     union_blocks = blocks + grid.blocks
+    check_size(union_blocks)
     cells = expand(union_blocks)
     for cell in cells:
         check_cell(cell)
