@@ -8,11 +8,13 @@ terminal, as plain lines when the output is not one.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import math
 import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
 
+from clarify.errors import ClarifyError
 from clarify.report import format_table, plot_comparison
 from clarify.runs import RunDir
 
@@ -91,6 +93,44 @@ class StatusBoard:
         self.last = status
 
 
+def _names(values: tuple[str, ...], option: str) -> None:
+    if any(not v.strip() for v in values):
+        raise ClarifyError(f"{option}: empty name in {','.join(values)!r}")
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise ClarifyError(f"{option}: {', '.join(twice)} given more than once")
+
+
+def check_demo(out: Path, tasks: tuple[str, ...], methods: tuple[str, ...], seeds: int, profile: str, workers: int,
+               skip_rate: float) -> None:
+    """Every check a demo's runs would make later, made before any dataset is generated (one ClarifyError line)."""
+    from clarify.configs import resolve
+    from clarify.methods import get_method
+    from clarify.runs import check_writable
+    from clarify.tasks import get_task
+
+    if seeds < 1 or workers < 1:
+        raise ClarifyError("--seeds and --workers must be >= 1")
+    _names(tasks, "--tasks")
+    _names(methods, "--methods")
+    for task in tasks:
+        spec = get_task(task)
+        if spec.suite != "metaworld":
+            raise ClarifyError(
+                f"--tasks {spec.name}: the demo generates scripted data, which covers Metaworld tasks only; for "
+                f"{spec.name}, make SAC data with `clarify data generate {spec.name} --source sac --out FILE` and "
+                "run `clarify train`")
+    for method in methods:
+        get_method(method)
+    if not (math.isfinite(skip_rate) and skip_rate >= 0):
+        raise ClarifyError(f"--skip-rate must be a finite number >= 0, got {skip_rate}")
+    for task in tasks:  # the configs the runs will build
+        for method in methods:
+            for seed in range(seeds):
+                resolve(profile, {"task": task, "method": method, "seed": seed, "teacher": {"skip_rate": skip_rate}})
+    check_writable(out)
+
+
 def run_demo(
     out: Path,
     tasks: tuple[str, ...] = DEMO_TASKS,
@@ -100,13 +140,7 @@ def run_demo(
     workers: int = 2,
     skip_rate: float = DEMO_SKIP_RATE,
 ) -> list[dict]:
-    from clarify.methods import get_method
-    from clarify.tasks import get_task
-
-    for task in tasks:
-        get_task(task)
-    for method in methods:
-        get_method(method)
+    check_demo(out, tasks, methods, seeds, profile, workers, skip_rate)
     start = time.time()
     out.mkdir(parents=True, exist_ok=True)
     datasets = {task: ensure_dataset(out, task) for task in tasks}
