@@ -121,6 +121,39 @@ def test_a_grid_too_large_is_one_line_before_it_is_expanded(tmp_path, capsys, op
     assert not out.exists()
 
 
+def _cuda_here() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        pytest.param(["--set", "device=cuda"], "cell dial-turn/mr/eps0.5/seed0: device 'cuda' requested but CUDA is "
+                     "not available here (the local backend runs every cell on this machine)",
+                     marks=pytest.mark.skipif(_cuda_here(), reason="this machine has CUDA")),
+        (["--data-seed", "-1"], "--data-seed must be in [0, 2**32), got -1"),
+        (["--workers", "0"], "--workers must be >= 1, got 0"),
+        (["--cpus-per-cell", "0"], "--cpus-per-cell must be > 0, got 0.0"),
+        (["--out-under-a-file"], "{out}: {file} is not a directory"),
+    ],
+)
+def test_a_dry_run_makes_every_check_of_a_real_run(tmp_path, capsys, options, message):
+    """Both refuse in the same line before writing anything, so a dry run that passes means the sweep starts."""
+    out = tmp_path / "sweep"
+    if options == ["--out-under-a-file"]:
+        (tmp_path / "file").write_text("")
+        out, options = tmp_path / "file" / "sweep", []
+    message = message.format(out=out, file=tmp_path / "file")
+    argv = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5", *TINY,
+            *options, "--out", str(out)]
+    for extra in (["--dry-run"], []):
+        assert main([*argv, *extra]) == 2
+        assert capsys.readouterr().err == f"clarify: error: {message}\n"
+        assert sorted(p.name for p in tmp_path.iterdir()) == (["file"] if out.parent.name == "file" else [])
+
+
 def test_parsers():
     assert parse_list("0-2,5", "--seeds", int) == [0, 1, 2, 5]
     assert parse_set("encoder.use_quad_loss=True,false") == ("encoder.use_quad_loss", [True, False])

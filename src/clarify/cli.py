@@ -358,7 +358,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         data_seed=args.data_seed,
     )
     if args.dry_run:
-        grid = check_sweep_dir(Path(args.out).resolve(), grid, args.extend)
+        grid = check_sweep_dir(Path(args.out).resolve(), grid, args.extend, backend=args.backend,
+                               workers=args.workers, cpus_per_cell=args.cpus_per_cell,
+                               gpus_per_cell=args.gpus_per_cell)
         print("\n".join([*(f"note: {n}" for n in grid.notes), *(c.path for c in grid.cells)]))
         print(f"{len(grid.cells)} cells; nothing written")
         return 0
@@ -563,7 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--dry-run",
         action="store_true",
-        help="list the cells (checked against --out's sweep) and exit; nothing is written",
+        help="list the cells after every check a real run makes (--out's sweep included) and exit; nothing is written",
     )
     p.add_argument("--out", required=True, help="sweep directory (re-run the same command to resume)")
     p.set_defaults(func=cmd_sweep)

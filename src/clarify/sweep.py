@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clarify.configs import PROFILES, RunConfig, as_dict, resolve
+from clarify.configs import PROFILES, SEED_LIMIT, RunConfig, as_dict, resolve
 from clarify.errors import ClarifyError
 from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, jsonable, read_json, write_json
 
@@ -437,6 +437,8 @@ def build_grid(
             raise ClarifyError(f"--steps must be >= 1, got {steps}")
         axes["steps"] = steps
     if data_seed is not None:
+        if not 0 <= data_seed < SEED_LIMIT:
+            raise ClarifyError(f"--data-seed must be in [0, 2**32), got {data_seed}")
         axes["data_seed"] = data_seed
 
     notes: list[str] = []
@@ -1011,16 +1013,58 @@ def _finished_state(root: Path, cell: Cell) -> str | None:
     return "finished"
 
 
-def check_sweep_dir(root: Path, grid: Grid, extend: bool = False) -> Grid:
+def check_sweep_dir(root: Path, grid: Grid, extend: bool = False, *, backend: str = "local",
+                    workers: int | None = None, cpus_per_cell: float = 1.0, gpus_per_cell: float = 1.0) -> Grid:
     """The grid a sweep in ``root`` would run (the union with the stored one for ``extend``), or the
-    ClarifyError it would stop with; nothing is written."""
+    ClarifyError it would stop with: every check :func:`run_sweep` makes before it writes, so
+    ``--dry-run`` (which calls this alone) passes exactly when the sweep would start. Nothing is left
+    behind (the folder's writability is probed with a file that is removed, in folders that are removed)."""
+    if backend not in ("local", "ray"):
+        raise ClarifyError(f"--backend must be local or ray, got {backend!r}")
+    if workers is not None and workers < 1:
+        raise ClarifyError(f"--workers must be >= 1, got {workers}")
+    if cpus_per_cell <= 0:
+        raise ClarifyError(f"--cpus-per-cell must be > 0, got {cpus_per_cell}")
+    if gpus_per_cell <= 0 or (gpus_per_cell > 1 and not float(gpus_per_cell).is_integer()):  # Ray's rule
+        raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
     if root.exists() and not root.is_dir():
         raise ClarifyError(f"{root}: exists and is not a directory")
     if (root / SWEEP_FILE).exists():
         if extend:
             grid = extend_grid(root, grid)
         _compare_with_stored(root, read_json(root / SWEEP_FILE), grid_payload(grid), extend)
+    if backend == "local":
+        _check_devices(grid)
+    _probe_writable(root)
     return grid
+
+
+def _check_devices(grid: Grid) -> None:
+    """Local cells run on this machine: a cuda cell needs CUDA here (every such cell would fail alike)."""
+    first = {(c.profile, dict(c.overrides).get("device")): c for c in reversed(grid.cells)}  # what sets the device
+    cuda = next((c for c in first.values() if c.config().device == "cuda"), None)
+    if cuda is None:
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ClarifyError(f"cell {cuda.path}: device 'cuda' requested but CUDA is not available here (the local "
+                           "backend runs every cell on this machine)")
+
+
+def _probe_writable(root: Path) -> None:
+    """:func:`clarify.runs.check_writable` on ``root``, then remove the folders it created."""
+    from clarify.runs import check_writable
+
+    missing = []
+    level = root
+    while not level.exists() and level.parent != level:
+        missing.append(level)
+        level = level.parent
+    check_writable(root)
+    for folder in missing:  # deepest first
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 def run_sweep(
@@ -1042,15 +1086,9 @@ def run_sweep(
     ``extend``: add ``grid``'s cells to the sweep already in ``out`` and run the union's unfinished cells."""
     stream = stream or sys.stdout
     root = Path(out).resolve()
-    if backend not in ("local", "ray"):
-        raise ClarifyError(f"--backend must be local or ray, got {backend!r}")
-    if workers is not None and workers < 1:
-        raise ClarifyError(f"--workers must be >= 1, got {workers}")
-    if cpus_per_cell <= 0:
-        raise ClarifyError(f"--cpus-per-cell must be > 0, got {cpus_per_cell}")
-    if gpus_per_cell <= 0 or (gpus_per_cell > 1 and not float(gpus_per_cell).is_integer()):  # Ray's rule
-        raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
-    check_sweep_dir(root, grid, extend)  # refuse another grid before taking any lock or writing anything
+    # Refuse bad options, another grid or a folder we cannot write before taking any lock or writing anything.
+    check_sweep_dir(root, grid, extend, backend=backend, workers=workers, cpus_per_cell=cpus_per_cell,
+                    gpus_per_cell=gpus_per_cell)
     start = time.time()
     with RunLock(root, directory=True):
         stored = load_sweep(root)
