@@ -168,3 +168,63 @@ def test_runs_of_the_same_seed_are_never_dropped_silently(tmp_path, capsys):
                 f"the cell shows `{kept}` (finished) for that seed")
         assert f"- {line}" in table1
         assert captured.err.count(f"clarify: warning: {line}\n") == 1  # once, though Tables 1 and 3 both leave it out
+
+
+def _edit(path: Path, change) -> None:
+    payload = json.loads(path.read_text())
+    change(payload)
+    path.write_text(json.dumps(payload))
+
+
+BAD_FILES = {
+    "truncated summary": ("summary.json", lambda p: p.write_text(p.read_text()[:40]),
+                          "summary.json: not valid JSON ("),
+    "empty summary": ("summary.json", lambda p: p.write_text(""), "summary.json: not valid JSON ("),
+    "policy null": ("summary.json", lambda p: _edit(p, lambda s: s.update(policy=None)),
+                    "summary.json: field 'policy' must be an object, got null"),
+    "string seed": ("summary.json", lambda p: _edit(p, lambda s: s.update(seed="0")),
+                    "summary.json: field 'seed' must be an integer, got \"0\""),
+    "string score": ("summary.json", lambda p: _edit(p, lambda s: s["policy"].update(last5_mean="55")),
+                     "summary.json: field 'policy.last5_mean' must be a finite number or null, got \"55\""),
+    "missing labels": ("summary.json", lambda p: _edit(p, lambda s: s.pop("labels")),
+                       "summary.json: missing field 'labels'"),
+    "config seed string": ("config.json", lambda p: _edit(p, lambda c: c.update(seed="1")),
+                           "config.json: field 'seed' must be an integer, got \"1\""),
+    "config a list": ("config.json", lambda p: p.write_text("[1]"),
+                      "config.json: not valid JSON (expected an object, found a list)"),
+    "error.json without error": ("error.json", lambda p: p.write_text('{"cell": {}}'),
+                                 "error.json: missing field 'error'"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_a_run_file_of_the_wrong_shape_is_one_line_naming_file_and_field(tmp_path, capsys, case):
+    name, spoil, message = BAD_FILES[case]
+    fake_run(tmp_path / "good", method="mr", score=40.0)
+    bad = fake_run(tmp_path / "bad", method="oprl", seed=1, status="failed" if name == "error.json" else "finished")
+    spoil(bad / name)
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"clarify: error: {bad / message}") and err.count("\n") == 1
+    assert not (tmp_path / "report").exists()
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda s: s.update(cells="notalist"), "sweep.json: field 'cells' must be a list, got \"notalist\""),
+    (lambda s: s["cells"].__setitem__(1, 7), "sweep.json: cells[1]: expected an object, found a number"),
+    (lambda s: s["cells"][0].update(seed="0"), "sweep.json: cells[0]: field 'seed' must be an integer, got \"0\""),
+    (lambda s: s["blocks"][0].update(seeds=3), "sweep.json: blocks[0]: field 'seeds' must be a list, got 3"),
+    (lambda s: s.pop("format"), "sweep.json: missing field 'format'"),
+])
+def test_a_sweep_file_of_the_wrong_shape_is_one_line_for_report_and_sweep(tmp_path, capsys, change, message):
+    grid = build_grid(tasks="dial-turn", methods="mr", seeds="0,1", skip_rates="0.5", profile="smoke")
+    check_or_write_sweep_file(tmp_path, grid, ["test"])
+    fake_run(tmp_path / "dial-turn/mr/eps0.5/seed0", method="mr", seed=0)
+    _edit(tmp_path / "sweep.json", change)
+    before = (tmp_path / "sweep.json").read_text()
+    sweep = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0,1", "--skip-rates", "0.5",
+             "--profile", "smoke", "--out", str(tmp_path)]
+    for argv in (["report", str(tmp_path)], [*sweep, "--dry-run"], sweep, [*sweep, "--extend"]):
+        assert main(argv) == 2, argv
+        assert capsys.readouterr().err == f"clarify: error: {tmp_path / message}\n", argv
+    assert (tmp_path / "sweep.json").read_text() == before and not (tmp_path / "report").exists()

@@ -395,3 +395,17 @@ def _quote(text: str) -> str:
     import shlex
 
     return shlex.quote(text)
+
+
+def test_a_cell_with_a_broken_summary_is_failed_not_skipped_as_finished(tmp_path, capsys):
+    from test_report import fake_run
+
+    argv = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
+            "--profile", "smoke", "--out", str(tmp_path)]
+    cell = fake_run(tmp_path / "dial-turn/mr/eps0.5/seed0", method="mr", seed=0)
+    summary = cell / "summary.json"
+    summary.write_text(summary.read_text()[:50])  # cut by hand: the pipeline's writes are atomic
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert f"  failed dial-turn/mr/eps0.5/seed0: {summary}: not valid JSON (" in out
+    assert "0 run, 0 already finished, 1 failed" in out

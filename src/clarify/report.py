@@ -320,20 +320,20 @@ def _record_from_config(path: Path, config: dict, status: str, summary: dict | N
 
 def _read_run_dir(path: Path) -> RunRecord | None:
     """A record for a run directory, or None when ``path`` is not one of ours."""
-    from clarify.sweep import ERROR_FILE, _cell_settings
+    from clarify.sweep import ERROR_FILE, _cell_settings, read_error_file
 
     run = RunDir(path)
-    summary = config = error = None
-    with contextlib.suppress(ClarifyError):
-        summary = run.read_summary() if run.summary.is_file() else None
-    with contextlib.suppress(ClarifyError):
-        config = run.read_config() if run.config.is_file() else None
-    if summary is None and (path / ERROR_FILE).is_file():
-        with contextlib.suppress(ClarifyError):
-            error = read_json(path / ERROR_FILE)
+    if run.config.is_file() and not run.summary.is_file() and not (path / ERROR_FILE).is_file():
+        raw = read_json(run.config)
+        if isinstance(raw, dict) and "task" not in raw and "method" not in raw:
+            return None  # another program's config.json
+    # A file of ours that does not hold what we wrote is one error line, never a run shown as unfinished.
+    summary = run.read_summary() if run.summary.is_file() else None
+    config = run.read_config() if run.config.is_file() else None
+    error = read_error_file(path / ERROR_FILE) if summary is None and (path / ERROR_FILE).is_file() else None
     status = "finished" if summary is not None else "failed" if error is not None else "unfinished"
-    message = error.get("error") if isinstance(error, dict) else None
-    if config is None and isinstance(error, dict) and isinstance(error.get("cell"), dict):
+    message = error["error"] if error is not None else None
+    if config is None and error is not None and isinstance(error.get("cell"), dict):
         config = _cell_config(error["cell"], _cell_settings)
     if config is None and summary is not None:  # a summary alone: its axes, no settings
         config = {k: summary.get(k) for k in ("task", "method", "seed")}

@@ -157,6 +157,78 @@ def read_json(path: PathLike) -> Any:
         raise ClarifyError(f"{path}: not valid JSON ({error.msg} at {where})") from None
 
 
+# --------------------------------------------------------------------------------------------------
+# What a file read back must hold
+# --------------------------------------------------------------------------------------------------
+
+Schema = Mapping[str, str]
+"""Dotted field -> kind: ``str``, ``int``, ``number`` (finite, not a bool), ``bool``, ``object``, ``list``,
+or several joined by ``|`` (``number|null``). A field ending in ``?`` may be absent; a parent is listed
+before its fields. Fields the schema does not name are allowed (files from later versions)."""
+
+_KINDS: dict[str, Callable[[Any], bool]] = {
+    "str": lambda v: isinstance(v, str),
+    "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+    "bool": lambda v: isinstance(v, bool),
+    "object": lambda v: isinstance(v, dict),
+    "list": lambda v: isinstance(v, list),
+    "null": lambda v: v is None,
+}
+_KIND_NAMES = {"str": "a string", "int": "an integer", "number": "a finite number", "bool": "true or false",
+               "object": "an object", "list": "a list", "null": "null"}
+
+
+def check_schema(where: str, payload: Any, schema: Schema, entry: bool = False) -> dict:
+    """``payload`` if it is an object holding ``schema``'s fields, else one ClarifyError line naming ``where``
+    (a file, or with ``entry`` a file and an entry of it, ``sweep.json: cells[3]``) and the field."""
+    if not isinstance(payload, dict):
+        found = f"expected an object, found {_json_kind(payload)}"
+        raise ClarifyError(f"{where}: {found}" if entry else f"{where}: not valid JSON ({found})")
+    for dotted, kinds in schema.items():
+        optional = dotted.endswith("?")
+        dotted = dotted.rstrip("?")
+        *parents, name = dotted.split(".")
+        node: Any = payload
+        for parent in parents:
+            node = node.get(parent) if isinstance(node, dict) else None
+        if not isinstance(node, dict):
+            continue  # an optional parent that is absent
+        if name not in node:
+            if optional:
+                continue
+            raise ClarifyError(f"{where}: missing field {dotted!r}")
+        value = node[name]
+        if not any(_KINDS[kind](value) for kind in kinds.split("|")):
+            expected = " or ".join(_KIND_NAMES[kind] for kind in kinds.split("|"))
+            shown = _one_line(json.dumps(value, default=str), 40)
+            raise ClarifyError(f"{where}: field {dotted!r} must be {expected}, got {shown}")
+    return payload
+
+
+def _json_kind(value: Any) -> str:
+    for kind in ("null", "bool", "str", "list"):
+        if _KINDS[kind](value):
+            return {"null": "null", "bool": "a boolean", "str": "a string", "list": "a list"}[kind]
+    return "a number"
+
+
+SUMMARY_SCHEMA: Schema = {
+    "task": "str", "method": "str", "seed": "int", "skip_rate": "number", "profile?": "str|null",
+    "labels": "object", "labels.total": "int", "labels.clear": "int", "labels.no_cop": "int",
+    "labels.clarity_ratio": "number|null",
+    "reward": "object", "reward.pair_accuracy": "number|null", "reward.return_spearman": "number|null",
+    "policy": "object", "policy.metric": "str", "policy.last5_mean": "number|null", "policy.curve?": "list",
+    "precision?": "object", "wall_time_s": "number",
+}
+"""``summary.json`` as the pipeline writes it (what ``clarify report`` and ``clarify sweep`` read back)."""
+CONFIG_SCHEMA: Schema = {
+    "task": "str", "method": "str", "seed": "int", "feedback?": "int|null", "device?": "str",
+    "teacher?": "object", "teacher.skip_rate?": "number", "profile?": "str|null", "dataset_sha256?": "str",
+}
+"""The fields of ``config.json`` that name a run (the rest is checked by ``clarify.configs.from_dict``)."""
+
+
 def save_torch(path: PathLike, obj: Any) -> Path:
     """``torch.save`` through :func:`atomic_write`.
 
@@ -485,20 +557,13 @@ class RunDir:
 
     # -- config and summary ----------------------------------------------------------------------
     def read_config(self) -> dict:
-        return self._read_object(self.config)
+        return check_schema(str(self.config), read_json(self.config), CONFIG_SCHEMA)
 
     def read_summary(self) -> dict:
-        return self._read_object(self.summary)
+        return check_schema(str(self.summary), read_json(self.summary), SUMMARY_SCHEMA)
 
     def write_summary(self, summary: dict) -> Path:
         return write_json(self.summary, summary)
-
-    @staticmethod
-    def _read_object(path: Path) -> dict:
-        value = read_json(path)
-        if not isinstance(value, dict):
-            raise ClarifyError(f"{path}: not valid JSON (expected an object, found {type(value).__name__})")
-        return value
 
     def config_differences(self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE) -> list[str]:
         """Dotted keys where ``payload`` differs from the stored config.json (which must exist)."""

@@ -47,7 +47,7 @@ from typing import Any
 
 from clarify.configs import PROFILES, SEED_LIMIT, RunConfig, as_dict, resolve
 from clarify.errors import ClarifyError
-from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, jsonable, read_json, write_json
+from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, Schema, check_schema, jsonable, read_json, write_json
 
 SWEEP_FILE = "sweep.json"
 CELLS_LOG = "cells.jsonl"
@@ -643,10 +643,10 @@ def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str], extend
     cells to the stored ones (it is then the union from ``extend_grid``) and the file is rewritten."""
     path = root / SWEEP_FILE
     payload = grid_payload(grid)
-    if not path.exists():
+    stored = load_sweep(root)
+    if stored is None:
         write_json(path, {**payload, "created": _now(), "command": command})
         return False
-    stored = read_json(path)
     if _compare_with_stored(root, stored, payload, extend):
         extensions = [*stored.get("extended", []), {"time": _now(), "command": command}]
         write_json(path, {**payload, "created": stored.get("created"), "command": stored.get("command"),
@@ -654,12 +654,34 @@ def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str], extend
     return True
 
 
+SWEEP_SCHEMA: Schema = {"format": "int", "preset?": "str|null", "blocks": "list", "cells": "list", "extended?": "list"}
+BLOCK_SCHEMA: Schema = {"tasks": "list", "methods": "list", "seeds": "list", "skip_rates": "list", "feedback?": "list",
+                        "profiles?": "list", "sets?": "object"}
+CELL_SCHEMA: Schema = {"path": "str", "task": "str", "method": "str", "seed": "int", "skip_rate": "number",
+                       "feedback": "int|null", "profile": "str", "overrides": "object", "data": "object",
+                       "data.task": "str", "data.source": "str", "data.quality": "number", "data.seed": "int",
+                       "data.episodes?": "int|null", "data.steps?": "int|null"}
+ERROR_SCHEMA: Schema = {"error": "str", "cell?": "object"}
+"""``error.json`` in a failed cell's directory."""
+
+
 def load_sweep(root: Path) -> dict | None:
+    """The validated ``sweep.json`` in ``root`` (None when there is none); a file that does not hold what a
+    sweep writes is one ClarifyError line naming the file and the field."""
     path = Path(root) / SWEEP_FILE
-    if not path.is_file():
+    if not path.exists():
         return None
-    payload = read_json(path)
-    return payload if isinstance(payload, dict) and "cells" in payload else None
+    payload = check_schema(str(path), read_json(path), SWEEP_SCHEMA)
+    if payload["format"] != SWEEP_FORMAT:
+        raise ClarifyError(f"{path}: field 'format' is {payload['format']}, this version reads {SWEEP_FORMAT}")
+    for key, schema in (("blocks", BLOCK_SCHEMA), ("cells", CELL_SCHEMA)):
+        for i, entry in enumerate(payload[key]):
+            check_schema(f"{path}: {key}[{i}]", entry, schema, entry=True)
+    return payload
+
+
+def read_error_file(path: Path) -> dict:
+    return check_schema(str(path), read_json(path), ERROR_SCHEMA)
 
 
 def _now() -> str:
@@ -1010,6 +1032,10 @@ def _finished_state(root: Path, cell: Cell) -> str | None:
         return str(error)
     if changed:
         return f"{run.root} holds a run with a different config (differs in: {', '.join(changed)})"
+    try:
+        run.read_summary()  # a summary that does not hold what the pipeline writes is no finished run
+    except ClarifyError as error:
+        return str(error)
     return "finished"
 
 
@@ -1032,7 +1058,7 @@ def check_sweep_dir(root: Path, grid: Grid, extend: bool = False, *, backend: st
     if (root / SWEEP_FILE).exists():
         if extend:
             grid = extend_grid(root, grid)
-        _compare_with_stored(root, read_json(root / SWEEP_FILE), grid_payload(grid), extend)
+        _compare_with_stored(root, load_sweep(root), grid_payload(grid), extend)
     if backend == "local":
         _check_devices(grid)
     _probe_writable(root)

@@ -23,7 +23,7 @@ from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label, is_answered
 from clarify.label_app.store import LabelStore, labels_arrays
 from clarify.label_app.videos import DEFAULT_SIZE, Renderer, VideoCache, dataset_renderer
-from clarify.runs import RunDir, file_digest, read_json, save_npz
+from clarify.runs import RunDir, file_digest, save_npz
 
 TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_.~-]{16,256}")
 VIDEOS = "videos"
@@ -100,7 +100,7 @@ def _open_run(run_dir: Path, config: RunConfig | None, dataset: str | Path | Non
 
     run_dir = Path(run_dir)
     if (run_dir / "config.json").is_file():
-        payload = read_json(run_dir / "config.json")
+        payload = RunDir(run_dir).read_config()
         stored = from_dict(payload)
         config = config or stored
         dataset = dataset or payload.get("dataset")
