@@ -61,17 +61,14 @@ def check_listen(host: str, port: int) -> None:
     """The server could listen on ``host:port`` now (checked before anything is written, not held)."""
     import socket
 
-    try:
-        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
-    except (OSError, UnicodeError) as error:
-        raise ClarifyError(f"cannot listen on {host}: {getattr(error, 'strerror', None) or error}") from None
-    with socket.socket(family, kind, proto) as probe:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET  # as uvicorn binds
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn's own socket
         try:
-            probe.bind(address)
-        except OSError as error:
-            raise ClarifyError(f"cannot listen on {host}:{port} ({error.strerror or error}); "
-                               "pass another --port") from None
+            probe.bind((host.strip("[]"), port))
+        except (OSError, UnicodeError) as error:
+            reason = getattr(error, "strerror", None) or error
+            raise ClarifyError(f"cannot listen on {host}:{port} ({reason}); pass another --host or --port") from None
 
 
 def check_video_size(size: int) -> None:
