@@ -101,7 +101,8 @@ def test_sweep_cells_missing_failed_and_unfinished_are_shown_as_such(tmp_path, c
     assert row(table1, "mr") == ["_50.00 ± 10.00 [-77.06, 177.06]_", "failed (1/2)"]
     assert row(table1, "clarify") == ["**70.00 (1/2 seeds; 1 failed)**", "missing"]
     table3 = out.split("### Table 3")[1].split("###")[0]
-    assert row(table3, "mr")[0] == "_50.0% ± 10.0% [-77.1, 177.1]_" and row(table3, "clarify")[0] == "**80.0% (1/2 seeds; 1 failed)**"
+    assert row(table3, "mr")[0] == "_50.0% ± 10.0% [-77.1, 177.1]_"
+    assert row(table3, "clarify")[0] == "**80.0% (1/2 seeds; 1 failed)**"
     assert "| finished | 3 |" in out and "| failed | 2 |" in out and "| missing | 2 |" in out
     assert "| unfinished | 1 |" in out and "boom: dataset is broken" in out
     assert (tmp_path / "tables" / "table1.md").is_file() and not (tmp_path / "report").exists()
@@ -169,3 +170,82 @@ def test_a_finished_run_without_a_value_is_not_a_zero(tmp_path):
     table = write_report(tmp_path).tables[0].markdown()
     assert row(table, "mr") == ["n/a (1 finished without a value)"]
     assert row(table, "oprl") == ["0.00"]  # the only value: nothing to rank it against
+
+
+def test_runs_of_the_same_seed_are_never_dropped_silently(tmp_path, capsys):
+    """The same grid run twice under one parent (other data): every run is shown or named, and mixed data flagged."""
+    for grid, data, scores in (("first", "sha-a", (10.0, 20.0)), ("second", "sha-b", (70.0, 90.0))):
+        for seed, score in enumerate(scores):
+            run = fake_run(tmp_path / grid / f"mr-{seed}", method="mr", seed=seed, score=score)
+            config = json.loads((run / "config.json").read_text())
+            (run / "config.json").write_text(json.dumps(config | {"dataset_sha256": data}))
+    assert main(["report", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    table1 = captured.out.split("### Table 3")[0]
+    assert row(table1, "mr") == ["15.00 ± 5.00 [-48.53, 78.53] (2 datasets)"]  # the first grid's seeds, flagged as mixed data
+    for seed in (0, 1):
+        dropped, kept = tmp_path / "second" / f"mr-{seed}", tmp_path / "first" / f"mr-{seed}"
+        line = (f"left out: `{dropped}` (finished, seed {seed} (a different dataset)): "
+                f"the cell shows `{kept}` (finished) for that seed")
+        assert f"- {line}" in table1
+        assert captured.err.count(f"clarify: warning: {line}\n") == 1  # once, though Tables 1 and 3 both leave it out
+
+
+def _edit(path: Path, change) -> None:
+    payload = json.loads(path.read_text())
+    change(payload)
+    path.write_text(json.dumps(payload))
+
+
+BAD_FILES = {
+    "truncated summary": ("summary.json", lambda p: p.write_text(p.read_text()[:40]),
+                          "summary.json: not valid JSON ("),
+    "empty summary": ("summary.json", lambda p: p.write_text(""), "summary.json: not valid JSON ("),
+    "policy null": ("summary.json", lambda p: _edit(p, lambda s: s.update(policy=None)),
+                    "summary.json: field 'policy' must be an object, got null"),
+    "string seed": ("summary.json", lambda p: _edit(p, lambda s: s.update(seed="0")),
+                    "summary.json: field 'seed' must be an integer, got \"0\""),
+    "string score": ("summary.json", lambda p: _edit(p, lambda s: s["policy"].update(last5_mean="55")),
+                     "summary.json: field 'policy.last5_mean' must be a finite number or null, got \"55\""),
+    "missing labels": ("summary.json", lambda p: _edit(p, lambda s: s.pop("labels")),
+                       "summary.json: missing field 'labels'"),
+    "config seed string": ("config.json", lambda p: _edit(p, lambda c: c.update(seed="1")),
+                           "config.json: field 'seed' must be an integer, got \"1\""),
+    "config a list": ("config.json", lambda p: p.write_text("[1]"),
+                      "config.json: not valid JSON (expected an object, found a list)"),
+    "error.json without error": ("error.json", lambda p: p.write_text('{"cell": {}}'),
+                                 "error.json: missing field 'error'"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_a_run_file_of_the_wrong_shape_is_one_line_naming_file_and_field(tmp_path, capsys, case):
+    name, spoil, message = BAD_FILES[case]
+    fake_run(tmp_path / "good", method="mr", score=40.0)
+    bad = fake_run(tmp_path / "bad", method="oprl", seed=1, status="failed" if name == "error.json" else "finished")
+    spoil(bad / name)
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"clarify: error: {bad / message}") and err.count("\n") == 1
+    assert not (tmp_path / "report").exists()
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda s: s.update(cells="notalist"), "sweep.json: field 'cells' must be a list, got \"notalist\""),
+    (lambda s: s["cells"].__setitem__(1, 7), "sweep.json: cells[1]: expected an object, found a number"),
+    (lambda s: s["cells"][0].update(seed="0"), "sweep.json: cells[0]: field 'seed' must be an integer, got \"0\""),
+    (lambda s: s["blocks"][0].update(seeds=3), "sweep.json: blocks[0]: field 'seeds' must be a list, got 3"),
+    (lambda s: s.pop("format"), "sweep.json: missing field 'format'"),
+])
+def test_a_sweep_file_of_the_wrong_shape_is_one_line_for_report_and_sweep(tmp_path, capsys, change, message):
+    grid = build_grid(tasks="dial-turn", methods="mr", seeds="0,1", skip_rates="0.5", profile="smoke")
+    check_or_write_sweep_file(tmp_path, grid, ["test"])
+    fake_run(tmp_path / "dial-turn/mr/eps0.5/seed0", method="mr", seed=0)
+    _edit(tmp_path / "sweep.json", change)
+    before = (tmp_path / "sweep.json").read_text()
+    sweep = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0,1", "--skip-rates", "0.5",
+             "--profile", "smoke", "--out", str(tmp_path)]
+    for argv in (["report", str(tmp_path)], [*sweep, "--dry-run"], sweep, [*sweep, "--extend"]):
+        assert main(argv) == 2, argv
+        assert capsys.readouterr().err == f"clarify: error: {tmp_path / message}\n", argv
+    assert (tmp_path / "sweep.json").read_text() == before and not (tmp_path / "report").exists()

@@ -96,12 +96,72 @@ def test_a_bad_grid_fails_in_one_line_and_writes_nothing(tmp_path, capsys, optio
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--seeds", "0-1000"], "--seeds: 1,001 seeds, more than the limit of 1,000 seeds per sweep"),
+        # Counted, never built: on a range this size the list alone is a MemoryError.
+        (["--seeds", "0-99999999999999"], "--seeds: 100,000,000,000,000 seeds, more than the limit of 1,000 seeds "
+                                          "per sweep"),
+        (["--seeds", "0", "--feedback", "100-99999999999999"],
+         "--feedback: 99,999,999,999,900 values, more than the limit of 10,000 values per sweep"),
+        (["--seeds", "0-999", "--tasks", "dial-turn,hammer,sweep-into", "--skip-rates", "0.5,0.7"],
+         "the grid has 12,000 cells, more than the limit of 10,000 cells per sweep; split it into several sweeps"),
+    ],
+)
+def test_a_grid_too_large_is_one_line_before_it_is_expanded(tmp_path, capsys, options, message):
+    out = tmp_path / "sweep"
+    axes = {"--tasks": "dial-turn", "--methods": "mr,oprl", "--seeds": "0", "--skip-rates": "0.5"}
+    for flag, value in zip(options[::2], options[1::2]):
+        axes[flag] = value
+    argv = ["sweep", *[part for item in axes.items() for part in item], "--profile", "smoke", "--dry-run",
+            "--out", str(out)]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"clarify: error: {message}\n"
+    assert not out.exists()
+
+
+def _cuda_here() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        pytest.param(["--set", "device=cuda"], "cell dial-turn/mr/eps0.5/seed0: device 'cuda' requested but CUDA is "
+                     "not available here (the local backend runs every cell on this machine)",
+                     marks=pytest.mark.skipif(_cuda_here(), reason="this machine has CUDA")),
+        (["--data-seed", "-1"], "--data-seed must be in [0, 2**32), got -1"),
+        (["--workers", "0"], "--workers must be >= 1, got 0"),
+        (["--cpus-per-cell", "0"], "--cpus-per-cell must be > 0, got 0.0"),
+        (["--out-under-a-file"], "{out}: {file} is not a directory"),
+    ],
+)
+def test_a_dry_run_makes_every_check_of_a_real_run(tmp_path, capsys, options, message):
+    """Both refuse in the same line before writing anything, so a dry run that passes means the sweep starts."""
+    out = tmp_path / "sweep"
+    if options == ["--out-under-a-file"]:
+        (tmp_path / "file").write_text("")
+        out, options = tmp_path / "file" / "sweep", []
+    message = message.format(out=out, file=tmp_path / "file")
+    argv = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5", *TINY,
+            *options, "--out", str(out)]
+    for extra in (["--dry-run"], []):
+        assert main([*argv, *extra]) == 2
+        assert capsys.readouterr().err == f"clarify: error: {message}\n"
+        assert sorted(p.name for p in tmp_path.iterdir()) == (["file"] if out.parent.name == "file" else [])
+
+
 def test_parsers():
     assert parse_list("0-2,5", "--seeds", int) == [0, 1, 2, 5]
     assert parse_set("encoder.use_quad_loss=True,false") == ("encoder.use_quad_loss", [True, False])
     assert parse_set("teacher.rationality=none,2") == ("teacher.rationality", [None, 2.0])
     with pytest.raises(ClarifyError, match="given more than once"):
         parse_list("1,1", "--seeds", int)
+    with pytest.raises(ClarifyError, match=r"^--seeds: 3, 4 given more than once$"):
+        parse_list("0-5,4,3", "--seeds", int)
     with pytest.raises(ClarifyError, match="not one of"):
         parse_set("iql.actor=stochastic")
 
@@ -335,3 +395,17 @@ def _quote(text: str) -> str:
     import shlex
 
     return shlex.quote(text)
+
+
+def test_a_cell_with_a_broken_summary_is_failed_not_skipped_as_finished(tmp_path, capsys):
+    from test_report import fake_run
+
+    argv = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5",
+            "--profile", "smoke", "--out", str(tmp_path)]
+    cell = fake_run(tmp_path / "dial-turn/mr/eps0.5/seed0", method="mr", seed=0)
+    summary = cell / "summary.json"
+    summary.write_text(summary.read_text()[:50])  # cut by hand: the pipeline's writes are atomic
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert f"  failed dial-turn/mr/eps0.5/seed0: {summary}: not valid JSON (" in out
+    assert "0 run, 0 already finished, 1 failed" in out

@@ -320,20 +320,20 @@ def _record_from_config(path: Path, config: dict, status: str, summary: dict | N
 
 def _read_run_dir(path: Path) -> RunRecord | None:
     """A record for a run directory, or None when ``path`` is not one of ours."""
-    from clarify.sweep import ERROR_FILE, _cell_settings
+    from clarify.sweep import ERROR_FILE, _cell_settings, read_error_file
 
     run = RunDir(path)
-    summary = config = error = None
-    with contextlib.suppress(ClarifyError):
-        summary = run.read_summary() if run.summary.is_file() else None
-    with contextlib.suppress(ClarifyError):
-        config = run.read_config() if run.config.is_file() else None
-    if summary is None and (path / ERROR_FILE).is_file():
-        with contextlib.suppress(ClarifyError):
-            error = read_json(path / ERROR_FILE)
+    if run.config.is_file() and not run.summary.is_file() and not (path / ERROR_FILE).is_file():
+        raw = read_json(run.config)
+        if isinstance(raw, dict) and "task" not in raw and "method" not in raw:
+            return None  # another program's config.json
+    # A file of ours that does not hold what we wrote is one error line, never a run shown as unfinished.
+    summary = run.read_summary() if run.summary.is_file() else None
+    config = run.read_config() if run.config.is_file() else None
+    error = read_error_file(path / ERROR_FILE) if summary is None and (path / ERROR_FILE).is_file() else None
     status = "finished" if summary is not None else "failed" if error is not None else "unfinished"
-    message = error.get("error") if isinstance(error, dict) else None
-    if config is None and isinstance(error, dict) and isinstance(error.get("cell"), dict):
+    message = error["error"] if error is not None else None
+    if config is None and error is not None and isinstance(error.get("cell"), dict):
         config = _cell_config(error["cell"], _cell_settings)
     if config is None and summary is not None:  # a summary alone: its axes, no settings
         config = {k: summary.get(k) for k in ("task", "method", "seed")}
@@ -451,9 +451,11 @@ class CellStats:
     failed: int
     unfinished: int
     datasets: int
-    """Distinct dataset digests among the finished runs (> 1: the cell pools different data)."""
+    """Distinct dataset digests among the cell's finished runs, shown or left out (> 1: different data)."""
     no_value: int = 0
     """Finished runs without this value (e.g. a policy that was never evaluated)."""
+    left_out: list[tuple[RunRecord, RunRecord]] = field(default_factory=list)
+    """(run left out, run shown instead) for each run whose seed another run of the cell already has."""
 
     @property
     def mean(self) -> float | None:
@@ -513,17 +515,32 @@ class CellStats:
 def _stats(records: list[RunRecord], key: str) -> CellStats:
     by_seed: dict[int, RunRecord] = {}
     rank = {"finished": 0, "unfinished": 1, "failed": 2, "missing": 3}
-    for record in records:  # one run per seed: a finished copy wins over a failed one
+    for record in records:  # one run per seed: a finished copy wins over a failed one, else the first found
         if record.seed not in by_seed or rank[record.status] < rank[by_seed[record.seed].status]:
             by_seed[record.seed] = record
     chosen = list(by_seed.values())
+    shown = {id(r) for r in chosen}
+    # A sweep cell nobody ran is no run: only runs found on disk must be accounted for.
+    left_out = [(r, by_seed[r.seed]) for r in records if id(r) not in shown and r.status != "missing"]
     values = [v for r in chosen if r.status == "finished" and (v := r.value(key)) is not None]
     return CellStats(
         values=values, seeds=len(chosen), failed=sum(r.status == "failed" for r in chosen),
         unfinished=sum(r.status == "unfinished" for r in chosen),
-        datasets=len({r.dataset_sha256 for r in chosen if r.status == "finished" and r.dataset_sha256}),
+        datasets=len({r.dataset_sha256 for r in records if r.status == "finished" and r.dataset_sha256}),
         no_value=sum(r.status == "finished" and r.value(key) is None for r in chosen),
+        left_out=left_out,
     )
+
+
+def _left_out_notes(cells: Iterable[CellStats]) -> list[str]:
+    """One line per run a table cell does not show because another run of the cell has its seed."""
+    notes = []
+    for stats in cells:
+        for dropped, kept in stats.left_out:
+            data = "" if dropped.dataset_sha256 == kept.dataset_sha256 else " (a different dataset)"
+            notes.append(f"- left out: `{dropped.path}` ({dropped.status}, seed {dropped.seed}{data}): "
+                         f"the cell shows `{kept.path}` ({kept.status}) for that seed")
+    return notes
 
 
 @dataclass
@@ -534,14 +551,16 @@ class Table:
     rows: list[list[str]]
     csv_rows: list[dict]
     notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    """Runs found that the table does not show, one line each (also listed under the table)."""
 
     def markdown(self) -> str:
         lines = [f"### {self.title}", ""]
         lines.append("| " + " | ".join(self.header) + " |")
         lines.append("|" + "|".join("---" if i < 2 else "---:" for i in range(len(self.header))) + "|")
         lines += ["| " + " | ".join(row) + " |" for row in self.rows]
-        if self.notes:
-            lines += ["", *self.notes]
+        if self.notes or self.warnings:
+            lines += ["", *self.notes, *self.warnings]
         return "\n".join(lines) + "\n"
 
     def csv(self) -> str:
@@ -640,10 +659,12 @@ def _grid_table(
     header = ["Skip rate", "Algorithm", *tasks]
     rows, csv_rows = [], []
     digits = _digits(records, key)
+    shown: list[CellStats] = []
     for skip, group in blocks:
         row_keys = sorted({(r.method, r.variant) for r in group}, key=lambda mv: (_method_order(mv[0]), mv[1]))
         cells = {(mv, t): _stats([r for r in group if (r.method, r.variant) == mv and r.task == t], key)
                  for mv in row_keys for t in tasks}
+        shown += cells.values()
         asked = max((c.seeds for c in cells.values()), default=0)
         texts = {}
         for mv in row_keys:
@@ -683,7 +704,7 @@ def _grid_table(
     elsewhere = sum(r.budget != budgets[r.task] for r in asking)
     if elsewhere:
         notes.append(f"Not in this table: {elsewhere} run(s) at other budgets (Table 2 compares budgets).")
-    return Table(name, title, header, rows, csv_rows, notes)
+    return Table(name, title, header, rows, csv_rows, notes, _left_out_notes(shown))
 
 
 def _task_order(task: str) -> tuple[int, str]:
@@ -752,7 +773,8 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
         rows.append(row)
     notes = ["Mean ± std over seeds of the last-5-evaluation mean."]
     notes += [TABLE2_NOTES[m] for m in sorted(referenced) if m in TABLE2_NOTES]
-    return Table("table2", "Table 2: policy performance by number of queries", header, rows, csv_rows, notes)
+    return Table("table2", "Table 2: policy performance by number of queries", header, rows, csv_rows, notes,
+                 _left_out_notes(cells.values()))
 
 
 def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool, axis: Callable[[RunRecord], Any],
@@ -786,7 +808,8 @@ def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool
                              "paper_mean": ref[0] if ref else None, "paper_std": ref[1] if ref else None})
         rows.append(row)
     return Table(name, title, ["Variant", "", *tasks], rows, csv_rows,
-                 ["CLARIFY at skip rate 0.5; mean ± std over seeds of the last-5-evaluation mean."])
+                 ["CLARIFY at skip rate 0.5; mean ± std over seeds of the last-5-evaluation mean."],
+                 _left_out_notes(cells.values()))
 
 
 def _selector(record: RunRecord) -> str:
@@ -868,6 +891,11 @@ class Report:
     @property
     def markdown(self) -> str:
         return "\n".join(t.markdown() for t in self.tables)
+
+    @property
+    def warnings(self) -> list[str]:
+        """Every table's left-out runs, each once."""
+        return list(dict.fromkeys(w.removeprefix("- ") for t in self.tables for w in t.warnings))
 
 
 def write_report(root: str | Path, out: str | Path | None = None, paper: bool = False) -> Report:

@@ -26,6 +26,7 @@ ablation switch reads ``dial-turn/clarify/eps0.5_use_amb_loss=false/seed0``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import datetime
@@ -44,16 +45,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clarify.configs import PROFILES, RunConfig, as_dict, resolve
+from clarify.configs import PROFILES, SEED_LIMIT, RunConfig, as_dict, resolve
 from clarify.errors import ClarifyError
 from clarify.errors import one_line as _one_line
-from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, jsonable, read_json, write_json
+from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, Schema, check_schema, jsonable, read_json, write_json
 
 SWEEP_FILE = "sweep.json"
 CELLS_LOG = "cells.jsonl"
 ERROR_FILE = "error.json"
 DATA_DIR = "data"
 SWEEP_FORMAT = 1
+
+MAX_SEEDS = 1_000
+"""Seeds one sweep may ask for (the paper runs 6)."""
+MAX_CELLS = 10_000
+"""Cells one sweep may hold (the paper's Table 1 grid is 702); a larger study is several sweeps."""
 
 # Settings with an option of their own in ``clarify sweep``; --set may not name them.
 OWN_OPTIONS = {"task": "--tasks", "method": "--methods", "seed": "--seeds", "feedback": "--feedback",
@@ -65,24 +71,32 @@ OWN_OPTIONS = {"task": "--tasks", "method": "--methods", "seed": "--seeds", "fee
 # --------------------------------------------------------------------------------------------------
 
 
-def parse_list(text: str, what: str, convert: Callable[[str], Any] = str) -> list:
-    """``"a,b,c"`` as a list (``convert`` applied to each item); ``"0-5"`` is a range for integers."""
+def parse_list(text: str, what: str, convert: Callable[[str], Any] = str, limit: int = MAX_CELLS,
+               unit: str = "values") -> list:
+    """``"a,b,c"`` as a list (``convert`` applied to each item); ``"0-5"`` is a range for integers.
+
+    More than ``limit`` values is a one-line ClarifyError, raised before a range is expanded.
+    """
     items = [item.strip() for item in str(text).split(",") if item.strip()]
     if not items:
         raise ClarifyError(f"{what}: empty list")
-    values: list = []
+    parts: list[range | Any] = []
     for item in items:
         if convert is int and re.fullmatch(r"\d+-\d+", item):
             low, high = map(int, item.split("-"))
             if high < low:
                 raise ClarifyError(f"{what}: empty range {item!r}")
-            values.extend(range(low, high + 1))
+            parts.append(range(low, high + 1))
             continue
         try:
-            values.append(convert(item))
+            parts.append(convert(item))
         except ValueError:
             raise ClarifyError(f"{what}: {item!r} is not a valid {convert.__name__}") from None
-    duplicates = sorted({str(v) for v in values if values.count(v) > 1})
+    count = sum(len(p) if isinstance(p, range) else 1 for p in parts)
+    if count > limit:
+        raise ClarifyError(f"{what}: {count:,} {unit}, more than the limit of {limit:,} {unit} per sweep")
+    values = [v for p in parts for v in (p if isinstance(p, range) else (p,))]
+    duplicates = sorted(str(v) for v, n in collections.Counter(values).items() if n > 1)
     if duplicates:
         raise ClarifyError(f"{what}: {', '.join(duplicates)} given more than once")
     return values
@@ -403,7 +417,7 @@ def build_grid(
     if methods is not None:
         axes["methods"] = parse_list(methods, "--methods")
     if seeds is not None:
-        axes["seeds"] = parse_list(seeds, "--seeds", int)
+        axes["seeds"] = parse_list(seeds, "--seeds", int, limit=MAX_SEEDS, unit="seeds")
     if skip_rates is not None:
         axes["skip_rates"] = parse_list(skip_rates, "--skip-rates", float)
     if feedback is not None:
@@ -428,6 +442,8 @@ def build_grid(
             raise ClarifyError(f"--steps must be >= 1, got {steps}")
         axes["steps"] = steps
     if data_seed is not None:
+        if not 0 <= data_seed < SEED_LIMIT:
+            raise ClarifyError(f"--data-seed must be in [0, 2**32), got {data_seed}")
         axes["data_seed"] = data_seed
 
     notes: list[str] = []
@@ -463,6 +479,7 @@ def build_grid(
             from clarify.methods import get_method
 
             get_method(method)
+    check_size(blocks)
     cells = expand(blocks)
     for cell in cells:
         check_cell(cell)
@@ -470,6 +487,29 @@ def build_grid(
     if queryless and any(len(b.skip_rates) > 1 or len(b.feedback) > 1 for b in blocks):
         notes.append(f"{', '.join(queryless)} asks no queries: one cell per seed, at the first skip rate and budget")
     return Grid(blocks, preset, cells, notes)
+
+
+def grid_size(blocks: Iterable[Block]) -> int:
+    """How many cells ``expand(blocks)`` makes at most (exactly, for blocks that do not overlap), without
+    expanding them."""
+    total = 0
+    for block in blocks:
+        combos = math.prod(len(values) for values in block.sets.values())
+        per_task = sum(len(block.skip_rates) * len(block.feedback) if _asks_queries(m) else 1 for m in block.methods)
+        total += len(block.tasks) * per_task * len(block.profiles) * combos * len(block.seeds)
+    return total
+
+
+def check_size(blocks: Iterable[Block]) -> None:
+    """A grid over :data:`MAX_SEEDS` seeds or :data:`MAX_CELLS` cells is one ClarifyError line, before expansion."""
+    blocks = list(blocks)
+    seeds = len({seed for block in blocks for seed in block.seeds})
+    if seeds > MAX_SEEDS:
+        raise ClarifyError(f"--seeds: {seeds:,} seeds, more than the limit of {MAX_SEEDS:,} seeds per sweep")
+    cells = grid_size(blocks)
+    if cells > MAX_CELLS:
+        raise ClarifyError(f"the grid has {cells:,} cells, more than the limit of {MAX_CELLS:,} cells per sweep; "
+                           "split it into several sweeps")
 
 
 def check_cell(cell: Cell) -> RunConfig:
@@ -570,6 +610,7 @@ def extend_grid(root: Path, grid: Grid) -> Grid:
     except TypeError as exc:
         raise ClarifyError(f"{root / SWEEP_FILE}: its blocks cannot be read ({exc})") from None
     union_blocks = blocks + grid.blocks
+    check_size(union_blocks)
     cells = expand(union_blocks)
     for cell in cells:
         check_cell(cell)
@@ -607,10 +648,10 @@ def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str], extend
     cells to the stored ones (it is then the union from ``extend_grid``) and the file is rewritten."""
     path = root / SWEEP_FILE
     payload = grid_payload(grid)
-    if not path.exists():
+    stored = load_sweep(root)
+    if stored is None:
         write_json(path, {**payload, "created": _now(), "command": command})
         return False
-    stored = read_json(path)
     if _compare_with_stored(root, stored, payload, extend):
         extensions = [*stored.get("extended", []), {"time": _now(), "command": command}]
         write_json(path, {**payload, "created": stored.get("created"), "command": stored.get("command"),
@@ -618,12 +659,34 @@ def check_or_write_sweep_file(root: Path, grid: Grid, command: list[str], extend
     return True
 
 
+SWEEP_SCHEMA: Schema = {"format": "int", "preset?": "str|null", "blocks": "list", "cells": "list", "extended?": "list"}
+BLOCK_SCHEMA: Schema = {"tasks": "list", "methods": "list", "seeds": "list", "skip_rates": "list", "feedback?": "list",
+                        "profiles?": "list", "sets?": "object"}
+CELL_SCHEMA: Schema = {"path": "str", "task": "str", "method": "str", "seed": "int", "skip_rate": "number",
+                       "feedback": "int|null", "profile": "str", "overrides": "object", "data": "object",
+                       "data.task": "str", "data.source": "str", "data.quality": "number", "data.seed": "int",
+                       "data.episodes?": "int|null", "data.steps?": "int|null"}
+ERROR_SCHEMA: Schema = {"error": "str", "cell?": "object"}
+"""``error.json`` in a failed cell's directory."""
+
+
 def load_sweep(root: Path) -> dict | None:
+    """The validated ``sweep.json`` in ``root`` (None when there is none); a file that does not hold what a
+    sweep writes is one ClarifyError line naming the file and the field."""
     path = Path(root) / SWEEP_FILE
-    if not path.is_file():
+    if not path.exists():
         return None
-    payload = read_json(path)
-    return payload if isinstance(payload, dict) and "cells" in payload else None
+    payload = check_schema(str(path), read_json(path), SWEEP_SCHEMA)
+    if payload["format"] != SWEEP_FORMAT:
+        raise ClarifyError(f"{path}: field 'format' is {payload['format']}, this version reads {SWEEP_FORMAT}")
+    for key, schema in (("blocks", BLOCK_SCHEMA), ("cells", CELL_SCHEMA)):
+        for i, entry in enumerate(payload[key]):
+            check_schema(f"{path}: {key}[{i}]", entry, schema, entry=True)
+    return payload
+
+
+def read_error_file(path: Path) -> dict:
+    return check_schema(str(path), read_json(path), ERROR_SCHEMA)
 
 
 def _now() -> str:
@@ -969,19 +1032,65 @@ def _finished_state(root: Path, cell: Cell) -> str | None:
         return str(error)
     if changed:
         return f"{run.root} holds a run with a different config (differs in: {', '.join(changed)})"
+    try:
+        run.read_summary()  # a summary that does not hold what the pipeline writes is no finished run
+    except ClarifyError as error:
+        return str(error)
     return "finished"
 
 
-def check_sweep_dir(root: Path, grid: Grid, extend: bool = False) -> Grid:
+def check_sweep_dir(root: Path, grid: Grid, extend: bool = False, *, backend: str = "local",
+                    workers: int | None = None, cpus_per_cell: float = 1.0, gpus_per_cell: float = 1.0) -> Grid:
     """The grid a sweep in ``root`` would run (the union with the stored one for ``extend``), or the
-    ClarifyError it would stop with; nothing is written."""
+    ClarifyError it would stop with: every check :func:`run_sweep` makes before it writes, so
+    ``--dry-run`` (which calls this alone) passes exactly when the sweep would start. Nothing is left
+    behind (the folder's writability is probed with a file that is removed, in folders that are removed)."""
+    if backend not in ("local", "ray"):
+        raise ClarifyError(f"--backend must be local or ray, got {backend!r}")
+    if workers is not None and workers < 1:
+        raise ClarifyError(f"--workers must be >= 1, got {workers}")
+    if cpus_per_cell <= 0:
+        raise ClarifyError(f"--cpus-per-cell must be > 0, got {cpus_per_cell}")
+    if gpus_per_cell <= 0 or (gpus_per_cell > 1 and not float(gpus_per_cell).is_integer()):  # Ray's rule
+        raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
     if root.exists() and not root.is_dir():
         raise ClarifyError(f"{root}: exists and is not a directory")
     if (root / SWEEP_FILE).exists():
         if extend:
             grid = extend_grid(root, grid)
-        _compare_with_stored(root, read_json(root / SWEEP_FILE), grid_payload(grid), extend)
+        _compare_with_stored(root, load_sweep(root), grid_payload(grid), extend)
+    if backend == "local":
+        _check_devices(grid)
+    _probe_writable(root)
     return grid
+
+
+def _check_devices(grid: Grid) -> None:
+    """Local cells run on this machine: a cuda cell needs CUDA here (every such cell would fail alike)."""
+    first = {(c.profile, dict(c.overrides).get("device")): c for c in reversed(grid.cells)}  # what sets the device
+    cuda = next((c for c in first.values() if c.config().device == "cuda"), None)
+    if cuda is None:
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ClarifyError(f"cell {cuda.path}: device 'cuda' requested but CUDA is not available here (the local "
+                           "backend runs every cell on this machine)")
+
+
+def _probe_writable(root: Path) -> None:
+    """:func:`clarify.runs.check_writable` on ``root``, then remove the folders it created."""
+    from clarify.runs import check_writable
+
+    missing = []
+    level = root
+    while not level.exists() and level.parent != level:
+        missing.append(level)
+        level = level.parent
+    check_writable(root)
+    for folder in missing:  # deepest first
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 def run_sweep(
@@ -1003,15 +1112,9 @@ def run_sweep(
     ``extend``: add ``grid``'s cells to the sweep already in ``out`` and run the union's unfinished cells."""
     stream = stream or sys.stdout
     root = Path(out).resolve()
-    if backend not in ("local", "ray"):
-        raise ClarifyError(f"--backend must be local or ray, got {backend!r}")
-    if workers is not None and workers < 1:
-        raise ClarifyError(f"--workers must be >= 1, got {workers}")
-    if cpus_per_cell <= 0:
-        raise ClarifyError(f"--cpus-per-cell must be > 0, got {cpus_per_cell}")
-    if gpus_per_cell <= 0 or (gpus_per_cell > 1 and not float(gpus_per_cell).is_integer()):  # Ray's rule
-        raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
-    check_sweep_dir(root, grid, extend)  # refuse another grid before taking any lock or writing anything
+    # Refuse bad options, another grid or a folder we cannot write before taking any lock or writing anything.
+    check_sweep_dir(root, grid, extend, backend=backend, workers=workers, cpus_per_cell=cpus_per_cell,
+                    gpus_per_cell=gpus_per_cell)
     start = time.time()
     with RunLock(root, directory=True):
         stored = load_sweep(root)

@@ -14,6 +14,7 @@ from clarify.errors import ClarifyError
 
 class ConstantReward:
     ensemble_size = 1
+    trains_every_round = True
 
     def __init__(self, view: TransitionView):
         self._transitions = len(view)
