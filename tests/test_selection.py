@@ -152,3 +152,31 @@ def test_after_accept_random_keeps_accepted_candidates_not_the_most_uncertain():
 
     with pytest.raises(ClarifyError, match="after_accept"):
         SelectionConfig(after_accept="best")
+
+
+def test_after_accept_weighted_keeps_disagreement_but_not_at_the_price_of_clarity():
+    """An ensemble disagrees most on near-ties; weighting by rho_clr keeps the uncertain *and* answerable ones."""
+    # Clear beyond 0.27, which is an edge of this context's 10-bin histogram, so rho_clr can resolve it.
+    context, position = _context(lambda d: np.where(d > 0.27, Label.SECOND, Label.NO_COP))
+
+    def tie_disagreement(q):
+        d = np.abs(position[q[:, 0]] - position[q[:, 1]])
+        return np.exp(-(((d - 0.22) / 0.1) ** 2))  # largest on near-ties, inside the ambiguous range
+
+    context = SelectionContext(context.segments, context.buffer, disagreement=tie_disagreement, embed=context.embed)
+
+    def chosen(after_accept):
+        config = SelectionConfig(candidates_per_query=20, n_bins=10, after_accept=after_accept)
+        result = make_selector("rejection", config).select(context, np.random.default_rng(3), 50)
+        assert result.metrics["density"]["edges"][3] == pytest.approx(0.27, abs=0.005)
+        d = np.abs(position[result.queries[:, 0]] - position[result.queries[:, 1]])
+        return (d > 0.27).mean(), tie_disagreement(result.queries).mean()
+
+    clear_weighted, disagreement_weighted = chosen("weighted")
+    clear_paper, _ = chosen("disagreement")
+    _, disagreement_random = chosen("random")
+    oprl = make_selector("disagreement", SelectionConfig(candidates_per_query=20)).select(
+        context, np.random.default_rng(3), 50).queries
+    clear_oprl = (np.abs(position[oprl[:, 0]] - position[oprl[:, 1]]) > 0.27).mean()
+    assert clear_weighted >= clear_paper and clear_weighted > clear_oprl + 0.5  # the weight avoids the near-ties
+    assert disagreement_weighted > disagreement_random + 0.05  # and still asks where the ensemble is unsure

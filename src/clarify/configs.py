@@ -258,16 +258,17 @@ class SelectionConfig:
     """Candidate pool size as a multiple of the query batch M (pool = M x this)."""
     n_bins: int = 32
     """n_bin: histogram bins over embedding distance for CLARIFY's rejection sampling (Section 4.3)."""
-    after_accept: Literal["disagreement", "random"] = "random"
-    """CLARIFY: which M of the accepted to ask: a random M (docs/clarity.md), or the largest disagreement (paper)."""
+    after_accept: Literal["disagreement", "random", "weighted"] = "random"
+    """CLARIFY: which M of the accepted to ask: a random M (docs/clarity.md), the largest disagreement (paper),
+    or weighted: the M of the whole pool with the largest disagreement x rho_clr(d), the chance of an answer."""
     density_range: Literal["robust", "max"] = "robust"
     """Histogram span: robust = [0, 99th percentile] with the tail in the last bin; max = [0, max distance]."""
 
     def __post_init__(self) -> None:
         _positive("selection", candidates_per_query=self.candidates_per_query, n_bins=self.n_bins)
         _require(
-            self.after_accept in ("disagreement", "random"),
-            f"selection.after_accept must be disagreement or random, got {self.after_accept!r}",
+            self.after_accept in ("disagreement", "random", "weighted"),
+            f"selection.after_accept must be disagreement, random or weighted, got {self.after_accept!r}",
         )
         _require(
             self.density_range in ("robust", "max"),

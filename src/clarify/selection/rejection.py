@@ -122,7 +122,8 @@ def embedding_distances(context: SelectionContext, queries: np.ndarray) -> np.nd
 
 class RejectionSelector:
     """CLARIFY: rejection-sample a fresh pool by rho(d), then keep the M with the largest disagreement
-    (``after_accept="random"``: a uniform M of the accepted)."""
+    (``after_accept="random"``: a uniform M of the accepted; ``"weighted"``: the M of the whole pool with the
+    largest disagreement x rho_clr(d))."""
 
     name = "rejection"
     needs_disagreement = True
@@ -135,8 +136,15 @@ class RejectionSelector:
         pool, distances, density = self._pool_and_density(context, rng, m)
         accepted = rng.random(len(pool)) < density.acceptance(distances)
 
-        chosen = np.flatnonzero(accepted)[self._keep(context, rng, pool[accepted], m)]
-        topped_up = max(0, m - len(chosen))
+        if self.config.after_accept == "weighted":
+            # Issue 18.4: both signals at once -- the whole pool ranked by disagreement x rho_clr(d), the
+            # estimated chance that the pair is answered (the expected uncertainty an answer resolves).
+            assert context.disagreement is not None, "methods.build_parts pairs this selector with an ensemble"
+            score = context.disagreement(pool) * density.clear_share[density.bin_of(distances)]
+            chosen, topped_up = np.argsort(-score, kind="stable")[:m], 0
+        else:
+            chosen = np.flatnonzero(accepted)[self._keep(context, rng, pool[accepted], m)]
+            topped_up = max(0, m - len(chosen))
         if topped_up:
             rejected = np.flatnonzero(~accepted)
             chosen = np.concatenate([chosen, rejected[self._keep(context, rng, pool[rejected], topped_up)]])
