@@ -726,3 +726,74 @@ def test_label_serve_refuses_a_busy_port_and_a_bad_video_size_before_writing(dat
     assert capsys.readouterr().err == (f"clarify: error: {dataset[0]}: has no recorded simulator states, "
                                        "so its segments cannot be shown\n")
     assert not (tmp_path / "run").exists()
+
+
+# -- issue 20 item 7: the server's remaining holes ------------------------------------------------
+@pytest.mark.parametrize("name", ["².mp4", "%C2%B2.mp4", "١٢.mp4", "1 .mp4", "+1.mp4", "1.mp4.mp4", ".mp4",
+                                  "1" * 19 + ".mp4"])
+def test_every_malformed_video_name_is_a_404_not_a_server_error(served, name):
+    client, session, run_dir = served
+    wait_state(client)
+    response = client.get(f"/videos/{name}")
+    assert response.status_code == 404 and response.json()["error"].startswith("no video ")
+
+
+def test_an_answer_to_another_query_than_the_one_on_screen_is_refused(served):
+    client, session, run_dir = served
+    state = wait_state(client)
+    shown, later = session._open.queries[0], session._open.queries[1]
+    assert state["query"]["id"] == shown.id
+    ahead = answer_body(state, query=later.id, start0=later.start0, start1=later.start1)
+    response = client.post("/api/answer", json=ahead)
+    assert response.status_code == 409
+    assert response.json()["error"] == (f"query {later.id} is not the one on screen: batch {state['batch']['id']} "
+                                        f"shows query {shown.id} now; reload the page")
+    assert rows(run_dir) == []
+    assert client.post("/api/answer", json=answer_body(state)).status_code == 200
+
+
+@pytest.fixture(scope="module")
+def human_run(dataset, tmp_path_factory):
+    """A human run started (one batch open, nothing answered) and closed."""
+    run_dir = tmp_path_factory.mktemp("human") / "run"
+    with open_session(run_dir, dataset) as session:
+        wait_state(TestClient(create_app(session)))
+    return run_dir
+
+
+@pytest.mark.parametrize("given, message", [
+    (["--task", "hammer"], "--task dial-turn (given hammer)"),
+    (["--method", "clarify", "--feedback", "7"], "--method mr (given clarify), --feedback 6 (given 7)"),
+    (["--query-batch", "2", "--seed", "5"], "--query-batch 3 (given 2), --seed 0 (given 5)"),
+    (["--profile", "fast"], "--profile smoke (given fast)"),
+])
+def test_label_serve_on_an_existing_run_refuses_options_that_differ_from_it(human_run, dataset, monkeypatch, capsys,
+                                                                            given, message):
+    from clarify.cli import main
+
+    no_server(monkeypatch)
+    before = snapshot(human_run)
+    assert main(["label", "serve", "--run", str(human_run), "--port", str(free_port()), *given]) == 2
+    assert capsys.readouterr().err == (f"clarify: error: {human_run} holds a run with {message}; leave these "
+                                       "options out to resume it, or start a new run in another --run folder\n")
+    assert snapshot(human_run) == before
+    # The stored values themselves are accepted (the command goes on to the dataset check).
+    same = ["--task", "dial-turn", "--method", "mr", "--feedback", str(BUDGET), "--query-batch", str(M),
+            "--seed", "0", "--profile", "smoke", "--dataset", str(dataset[0])]
+    assert main(["label", "serve", "--run", str(human_run), "--port", str(free_port()), *same]) == 2
+    assert capsys.readouterr().err == (f"clarify: error: {dataset[0]}: has no recorded simulator states, "
+                                       "so its segments cannot be shown\n")
+
+
+@pytest.mark.parametrize("method", ["iql-gt", "iql-zero", "bc"])
+def test_label_serve_refuses_a_new_run_of_a_method_that_asks_no_queries(dataset, tmp_path, monkeypatch, capsys,
+                                                                        method):
+    from clarify.cli import main
+
+    no_server(monkeypatch)
+    assert main(["label", "serve", "--run", str(tmp_path / "run"), "--task", "dial-turn", "--method", method,
+                 "--dataset", str(dataset[0]), "--profile", "smoke", "--port", str(free_port())]) == 2
+    assert capsys.readouterr().err == (f"clarify: error: method {method!r} asks no queries, so people would have "
+                                       "nothing to label; a human run needs one of mr, pt, oprl, lire, oppo, "
+                                       "clarify\n")
+    assert not (tmp_path / "run").exists()

@@ -299,9 +299,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # -- human labelling ---------------------------------------------------------------------------
 def cmd_label_serve(args: argparse.Namespace) -> int:
     from clarify.label_app import serve
+    from clarify.label_app.service import check_resume_options
 
     config = None
-    if not (Path(args.run) / "config.json").is_file():
+    if (Path(args.run) / "config.json").is_file():
+        check_resume_options(args.run, {"--task": args.task, "--method": args.method, "--dataset": args.dataset,
+                                        "--profile": args.profile, "--feedback": args.feedback,
+                                        "--query-batch": args.query_batch, "--seed": args.seed})
+    else:
         missing = [
             flag
             for flag, value in (("--task", args.task), ("--method", args.method), ("--dataset", args.dataset))
@@ -310,13 +315,13 @@ def cmd_label_serve(args: argparse.Namespace) -> int:
         if missing:
             raise ClarifyError(f"{args.run} holds no run yet: a new human run needs {', '.join(missing)}")
         config = resolve(
-            args.profile,
+            args.profile or "fast",
             {
                 "task": args.task,
                 "method": args.method,
-                "seed": args.seed,
-                "feedback": args.feedback,
-                "query_batch": args.query_batch,
+                "seed": 0 if args.seed is None else args.seed,
+                "feedback": 100 if args.feedback is None else args.feedback,
+                "query_batch": 20 if args.query_batch is None else args.query_batch,
             },
         )
     serve(
@@ -326,7 +331,7 @@ def cmd_label_serve(args: argparse.Namespace) -> int:
         token=args.token,
         config=config,
         dataset=args.dataset,
-        profile=args.profile if config is not None else None,
+        profile=(args.profile or "fast") if config is not None else None,
         video_size=args.video_size,
     )
     return 0
@@ -546,10 +551,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--task", help="new runs: the task")
     q.add_argument("--method", help="new runs: the method choosing the queries (e.g. clarify, oprl, mr)")
     q.add_argument("--dataset", help="new runs: the dataset .h5 file")
-    q.add_argument("--profile", default="fast", choices=list(PROFILES), help="new runs: profile (default: fast)")
-    q.add_argument("--feedback", type=int, default=100, help="new runs: labels in all (default: 100, the paper's)")
-    q.add_argument("--query-batch", type=int, default=20, help="new runs: labels per batch M (default: 20)")
-    q.add_argument("--seed", type=int, default=0, help="new runs: seed (default: 0)")
+    # No defaults here: on an existing run an option given must equal the stored run's (None: not given).
+    q.add_argument("--profile", choices=list(PROFILES), help="new runs: profile (default: fast)")
+    q.add_argument("--feedback", type=int, help="new runs: labels in all (default: 100, the paper's)")
+    q.add_argument("--query-batch", type=int, help="new runs: labels per batch M (default: 20)")
+    q.add_argument("--seed", type=int, help="new runs: seed (default: 0)")
     add_server_options(q)
     q.set_defaults(func=cmd_label_serve)
     q = lsub.add_parser("export", help="write labels.npz (the run contract) from a human run's answer database")

@@ -12,11 +12,13 @@ Routes (every one checks the token when the app has one; POST bodies must be JSO
 Refusals are 4xx JSON ``{"error": "one line"}``: 401 without the right token, 400 for a Host header
 that is not the loopback address on a loopback bind (DNS rebinding), 415 for a body that is not
 JSON, 422 for malformed input (an answer outside left/right/cant_tell, a bad labeler name), 404
-for an unknown query, 409 for a stale batch, a pair that is not the query's, or an answer already given.
+for an unknown query or video, 409 for a stale batch, a query other than the one on screen, a pair that is
+not the query's, or an answer already given.
 """
 
 from __future__ import annotations
 
+import re
 import secrets
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -32,6 +34,7 @@ from clarify.label_app.session import LabelSession, RequestError
 
 STATIC = Path(__file__).with_name("static")
 LABELER_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.@-]{0,63}$"
+VIDEO_NAME = re.compile(r"([0-9]{1,18})\.mp4")
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "[::1]"})
 
 Labeler = Annotated[str, StringConstraints(pattern=LABELER_PATTERN)]
@@ -132,10 +135,10 @@ def create_app(session: LabelSession, token: str | None = None, allowed_hosts: f
 
     @app.get("/videos/{name}")
     def video(name: str) -> FileResponse:
-        stem, _, suffix = name.partition(".")
-        if suffix != "mp4" or not stem.isdigit() or len(stem) > 18:
+        found = VIDEO_NAME.fullmatch(name)  # ASCII digits only: str.isdigit() also takes "²", which int() refuses
+        if found is None:
             raise RequestError(404, f"no video {name!r}")
-        return FileResponse(session.video(int(stem)), media_type="video/mp4",
+        return FileResponse(session.video(int(found.group(1))), media_type="video/mp4",
                             headers={"Cache-Control": "private, max-age=86400, immutable"})
 
     return app

@@ -91,6 +91,41 @@ def is_human_run(run_dir: str | Path) -> bool:
     return store_path(run_dir).is_file()
 
 
+def check_asks_queries(method: str) -> None:
+    """A human run's method must ask for labels: one whose feedback protocol is None (iql-gt, iql-zero, bc)
+    would never show a query."""
+    from clarify.methods import METHODS, get_method
+
+    if get_method(method).feedback is None:
+        asking = [name for name, m in METHODS.items() if m.feedback is not None]
+        raise ClarifyError(f"method {method!r} asks no queries, so people would have nothing to label; "
+                           f"a human run needs one of {', '.join(asking)}")
+
+
+def check_resume_options(run_dir: str | Path, given: dict[str, Any]) -> None:
+    """On a run that exists, the options given (``{"--task": "hammer", ...}``, None: not given) must be the
+    stored run's; one line names each that differs, with both values."""
+    from clarify.tasks import feedback_budget
+
+    payload = RunDir(run_dir).read_config()
+    stored = {"--task": payload["task"], "--method": payload["method"], "--seed": payload["seed"],
+              "--feedback": payload.get("feedback"), "--query-batch": payload.get("query_batch"),
+              "--profile": payload.get("profile"), "--dataset": payload.get("dataset")}
+    differing = []
+    for flag, value in given.items():
+        if value is None or flag not in stored:
+            continue
+        if flag == "--feedback":
+            value = feedback_budget(payload["task"], value)  # 0 = the paper's budget, as a new run resolves it
+        elif flag == "--dataset":
+            value = str(Path(value).resolve())
+        if value != stored[flag]:
+            differing.append(f"{flag} {stored[flag]} (given {value})")
+    if differing:
+        raise ClarifyError(f"{run_dir} holds a run with {', '.join(differing)}; leave these options out to resume "
+                           "it, or start a new run in another --run folder")
+
+
 def _open_run(run_dir: Path, config: RunConfig | None, dataset: str | Path | None, profile: str | None,
               progress: bool = False) -> Any:
     from clarify.pipeline import Run
@@ -105,6 +140,7 @@ def _open_run(run_dir: Path, config: RunConfig | None, dataset: str | Path | Non
     if config is None or dataset is None:
         raise ClarifyError(f"{run_dir} holds no run yet (no config.json): give the task, method and dataset "
                            "to start one")
+    check_asks_queries(config.method)
     return Run(config, dataset, run_dir, teacher=HumanTeacher(), progress=progress, profile=profile)
 
 

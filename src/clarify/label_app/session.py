@@ -178,6 +178,11 @@ class LabelSession:
             query = next((q for q in batch.queries if q.id == query_id), None)
             if query is None:
                 raise RequestError(404, f"unknown query {query_id} in batch {batch.id}")
+            answered = self._answered_ids(batch, labeler)
+            on_screen = next((q for q in batch.queries if q.id not in answered), None)
+            if query.id not in answered and on_screen is not None and query.id != on_screen.id:
+                raise RequestError(409, f"query {query_id} is not the one on screen: batch {batch.id} shows query "
+                                        f"{on_screen.id} now; reload the page")
             if (start0, start1) != (query.start0, query.start1):
                 raise RequestError(409, f"query {query_id} shows segments ({query.start0}, {query.start1}), "
                                         f"not ({start0}, {start1})")
