@@ -132,7 +132,7 @@ def replay(run_dir: str | Path, repeats: int = 20) -> dict:
     import tempfile
 
     from clarify.configs import from_dict
-    from clarify.feedback.buffer import PreferenceBuffer
+    from clarify.feedback.buffer import PreferenceBuffer, load_labels
     from clarify.selection.rejection import RejectionSelector
     from clarify.selection.types import SelectionContext
 
@@ -143,7 +143,7 @@ def replay(run_dir: str | Path, repeats: int = 20) -> dict:
     parts = run.parts
     parts.encoder.model.load_state_dict(torch.load(run_dir / "checkpoints/encoder.pt", weights_only=False)["model"])
     parts.reward.load_state_dict(torch.load(run_dir / "checkpoints/reward.pt", weights_only=False))
-    labels = np.load(run_dir / "labels.npz")
+    labels = load_labels(run_dir / "labels.npz")
     buffer = PreferenceBuffer()
     buffer.add(np.stack([labels["start0"], labels["start1"]], axis=1), labels["label"], 0)
     context = SelectionContext(run.segments, buffer, disagreement=parts.reward.disagreement, embed=parts.encoder.embed)

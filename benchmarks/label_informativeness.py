@@ -25,6 +25,7 @@ import numpy as np
 
 from clarify.data import load_dataset
 from clarify.data.segments import SegmentIndex
+from clarify.feedback.buffer import load_labels
 from clarify.feedback.labels import Label
 from clarify.runs import read_json
 
@@ -71,8 +72,7 @@ def main() -> None:
         if length not in by_length:
             segments = SegmentIndex.of(dataset, length)
             by_length[length] = segments, np.sort(segments.segment_sums(rewards, segments.starts))
-        with np.load(labels_file) as npz:
-            labels = {key: npz[key] for key in npz.files}
+        labels = load_labels(labels_file)
         segments, sorted_returns = by_length[length]
         positions = label_positions(labels, segments, rewards, sorted_returns)
         if positions is not None:

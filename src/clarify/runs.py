@@ -224,6 +224,29 @@ CONFIG_SCHEMA: Schema = {
 """The fields of ``config.json`` that name a run (the rest is checked by ``clarify.configs.from_dict``)."""
 
 
+METRICS_SCHEMAS: Mapping[str, Schema] = {
+    "": {"event?": "str", "time?": "number"},
+    "round": {"round?": "int", "labels_total?": "int", "batch_clarity_ratio?": "number|null",
+              "clarity_ratio?": "number|null"},
+    "eval": {"step?": "int", "score?": "number|null"},
+}
+"""A ``metrics.jsonl`` record's fields that resuming runs and figures read: every record (``""``), and per
+event. Any may be absent (older versions logged fewer); one of the wrong kind makes the record malformed."""
+
+
+def _is_metrics_record(record: Any) -> bool:
+    if not isinstance(record, dict):
+        return False
+    try:
+        check_schema("metrics.jsonl", record, METRICS_SCHEMAS[""], entry=True)
+        event = record.get("event")
+        if event in METRICS_SCHEMAS and event:
+            check_schema("metrics.jsonl", record, METRICS_SCHEMAS[event], entry=True)
+    except ClarifyError:
+        return False
+    return True
+
+
 def save_torch(path: PathLike, obj: Any) -> Path:
     """``torch.save`` through :func:`atomic_write`.
 
@@ -649,7 +672,8 @@ class RunDir:
     def read_metrics(self) -> list[dict]:
         """The records of metrics.jsonl, oldest first.
 
-        An unterminated last line (a kill mid-write) and malformed lines are left out with one warning.
+        An unterminated last line (a kill mid-write) and malformed lines (not JSON, not an object, or a
+        field of :data:`METRICS_SCHEMAS` of the wrong kind) are left out with one warning.
         """
         data = self._metrics_bytes()
         lines = data.split(b"\n")
@@ -662,7 +686,7 @@ class RunDir:
                 record = json.loads(line)
             except ValueError:  # JSONDecodeError and UnicodeDecodeError
                 record = None
-            if isinstance(record, dict):
+            if _is_metrics_record(record):
                 records.append(record)
             else:
                 malformed += 1

@@ -1008,9 +1008,16 @@ class SweepResult:
 
 
 def _log_cell(root: Path, **record: Any) -> None:
+    """Append one line to ``cells.jsonl``, a log for people that no command reads back; a partial last line
+    (a kill mid-write, a cut by hand) is ended first so that this record stays a line of its own."""
     line = json.dumps(jsonable({"time": _now(), **record})) + "\n"
-    with contextlib.suppress(OSError), open(root / CELLS_LOG, "a") as f:
-        f.write(line)
+    with contextlib.suppress(OSError), open(root / CELLS_LOG, "a+b") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell():
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                line = "\n" + line
+        f.write(line.encode())
         f.flush()
         os.fsync(f.fileno())
 

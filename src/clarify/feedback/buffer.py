@@ -2,13 +2,54 @@
 
 from __future__ import annotations
 
+import zipfile
+from pathlib import Path
+
 import numpy as np
 
-from clarify.errors import ClarifyError
-from clarify.feedback.labels import is_answered
+from clarify.errors import ClarifyError, one_line
+from clarify.feedback.labels import Label, is_answered
 
 FIELDS = {"start0": np.int64, "start1": np.int64, "label": np.int8, "round": np.int32}
 """The arrays of ``labels.npz`` and their dtypes."""
+
+
+def load_labels(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of a ``labels.npz`` checked against the run contract (exactly :data:`FIELDS` with their
+    dtypes, one dimension each, equal lengths, every label a :class:`Label`, segment starts and rounds
+    >= 0), or one ClarifyError line naming the file and what is wrong. Nothing in it is unpickled."""
+    path = Path(path)
+    try:
+        archive = np.load(path, allow_pickle=False)
+        if not isinstance(archive, np.lib.npyio.NpzFile):
+            raise ClarifyError(f"{path}: not a labels.npz archive (it holds a single array)")
+        with archive:
+            names = sorted(archive.files)
+            if names != sorted(FIELDS):
+                raise ClarifyError(f"{path}: holds arrays {', '.join(names) or 'none'}, expected "
+                                   f"{', '.join(sorted(FIELDS))}")
+            arrays = {name: archive[name] for name in FIELDS}
+    except OSError as error:
+        raise ClarifyError(f"{path}: {one_line(error.strerror or str(error), 120)}") from None
+    except (ValueError, EOFError, zipfile.BadZipFile) as error:  # truncated, empty, pickled objects, not an npz
+        raise ClarifyError(f"{path}: not a valid labels.npz ({one_line(str(error) or type(error).__name__, 120)})"
+                           ) from None
+    for name, dtype in FIELDS.items():
+        if arrays[name].dtype != np.dtype(dtype) or arrays[name].ndim != 1:
+            raise ClarifyError(f"{path}: array {name!r} must be one-dimensional {np.dtype(dtype)}, got "
+                               f"{arrays[name].ndim}-d {arrays[name].dtype}")
+    lengths = {name: len(a) for name, a in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        raise ClarifyError(f"{path}: arrays of different lengths ({', '.join(f'{k} {v}' for k, v in lengths.items())})")
+    outside = ~np.isin(arrays["label"], [int(label) for label in Label])
+    if outside.any():
+        at = int(np.flatnonzero(outside)[0])
+        raise ClarifyError(f"{path}: label {int(arrays['label'][at])} at index {at} is not one of "
+                           f"{min(Label)}..{max(Label)} ({', '.join(label.name.lower() for label in Label)})")
+    for name in ("start0", "start1", "round"):
+        if (arrays[name] < 0).any():
+            raise ClarifyError(f"{path}: array {name!r} holds a negative value")
+    return arrays
 
 
 class PreferenceBuffer:

@@ -16,14 +16,14 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from clarify.errors import ClarifyError
+from clarify.errors import ClarifyError, one_line
 from clarify.feedback.labels import Label
 
 Mode = Literal["run", "calibrate"]
@@ -68,6 +68,46 @@ CREATE TABLE IF NOT EXISTS submissions (
     PRIMARY KEY (batch, labeler)
 );
 """
+_QUOTED_ANSWERS = ", ".join(f"'{a}'" for a in ANSWERS)
+_ROW_CHECKS: tuple[tuple[str, str, str, str], ...] = (
+    ("meta", "value", "typeof(key) = 'text' AND typeof(value) = 'text'", "text"),
+    ("batches", "round", "typeof(round) = 'integer' AND round >= 0", "an integer >= 0"),
+    ("batches", "status", "status IN ('open', 'submitted', 'trained')", "open, submitted or trained"),
+    ("queries", "batch", "batch IN (SELECT id FROM batches)", "a batch that exists"),
+    ("queries", "position", "typeof(position) = 'integer' AND position >= 0", "an integer >= 0"),
+    ("queries", "start0", "typeof(start0) = 'integer' AND start0 >= 0", "a segment start (an integer >= 0)"),
+    ("queries", "start1", "typeof(start1) = 'integer' AND start1 >= 0", "a segment start (an integer >= 0)"),
+    ("answers", "query", "query IN (SELECT id FROM queries)", "a query that exists"),
+    ("answers", "start0", "start0 IS (SELECT start0 FROM queries WHERE id = answers.query)", "its query's start0"),
+    ("answers", "start1", "start1 IS (SELECT start1 FROM queries WHERE id = answers.query)", "its query's start1"),
+    ("answers", "answer", f"answer IN ({_QUOTED_ANSWERS})", ", ".join(ANSWERS)),
+    ("answers", "label", "typeof(label) = 'integer' AND label IS CASE answer "
+     + " ".join(f"WHEN '{a}' THEN {int(label)}" for a, label in ANSWERS.items()) + " END",
+     "the label of its answer (" + ", ".join(f"{a} {int(label)}" for a, label in ANSWERS.items()) + ")"),
+    ("answers", "labeler", "typeof(labeler) = 'text'", "text"),
+    ("answers", "seconds", "seconds IS NULL OR typeof(seconds) IN ('real', 'integer')", "a number or null"),
+    ("answers", "answered_at", "typeof(answered_at) IN ('real', 'integer')", "a number"),
+    ("answers", "undone_at", "undone_at IS NULL OR typeof(undone_at) IN ('real', 'integer')", "a number or null"),
+    ("answers", "source", "source IN ('person', 'repeat')", "person or repeat"),
+    ("submissions", "batch", "batch IN (SELECT id FROM batches)", "a batch that exists"),
+    ("submissions", "labeler", "typeof(labeler) = 'text'", "text"),
+)
+"""What every row of an existing database must hold: (table, column, SQL condition, what it means)."""
+
+
+def _schema_columns() -> dict[str, tuple[str, ...]]:
+    db = sqlite3.connect(":memory:")
+    try:
+        db.executescript(_SCHEMA)
+        tables = [row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table' AND "
+                                                "name NOT LIKE 'sqlite_%'")]
+        return {t: tuple(row[1] for row in db.execute(f"PRAGMA table_info({t})")) for t in tables}
+    finally:
+        db.close()
+
+
+_COLUMNS = _schema_columns()
+"""Each table of :data:`_SCHEMA` and its columns."""
 _LIVE_INDEX = {
     "run": "CREATE UNIQUE INDEX IF NOT EXISTS one_live_answer ON answers(query) WHERE undone_at IS NULL",
     "calibrate": "CREATE UNIQUE INDEX IF NOT EXISTS one_live_answer ON answers(query, labeler) WHERE undone_at IS NULL",
@@ -111,20 +151,30 @@ class LabelStore:
         self.path = Path(path)
         self.mode = mode
         self._lock = threading.RLock()
+        existing = self.path.exists()
         try:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
             self._db.row_factory = sqlite3.Row
+            if existing:  # before anything is written: a file that is not ours is refused, never "repaired"
+                self._check_tables()
             mode_row = self._db.execute("PRAGMA journal_mode=WAL").fetchone()
             self._db.execute("PRAGMA synchronous=FULL")  # WAL + FULL: a committed answer survives a power cut
             self._db.execute("PRAGMA foreign_keys=ON")
             with self._write():
-                for statement in _SCHEMA.split(";"):
-                    if statement.strip():
-                        self._db.execute(statement)
+                if not existing:
+                    for statement in _SCHEMA.split(";"):
+                        if statement.strip():
+                            self._db.execute(statement)
+                self._check_meta({"schema": SCHEMA_VERSION, "mode": mode, **(identity or {})}, existing)
                 self._db.execute(_LIVE_INDEX[mode])
-                self._check_meta({"schema": SCHEMA_VERSION, "mode": mode, **(identity or {})})
+            if existing:
+                self._check_rows()
         except sqlite3.DatabaseError as error:
-            raise ClarifyError(f"{self.path}: not a usable label database ({error})") from None
+            self._close_quietly()
+            raise ClarifyError(f"{self.path}: not a usable label database ({one_line(str(error), 120)})") from None
+        except ClarifyError:
+            self._close_quietly()
+            raise
         if mode_row is None or str(mode_row[0]).lower() != "wal":
             raise ClarifyError(f"{self.path}: SQLite refused WAL mode (journal_mode={mode_row and mode_row[0]})")
 
@@ -144,9 +194,41 @@ class LabelStore:
                 raise
             self._db.execute("COMMIT")
 
-    def _check_meta(self, expected: dict[str, str]) -> None:
+    def _close_quietly(self) -> None:
+        db = getattr(self, "_db", None)
+        if db is not None:
+            with suppress(sqlite3.Error):
+                db.close()
+
+    def _check_tables(self) -> None:
+        """An existing file holds every table of :data:`_SCHEMA` with its columns (more are allowed)."""
+        found = {row[0] for row in self._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        for table, columns in _COLUMNS.items():
+            if table not in found:
+                raise ClarifyError(f"{self.path}: no table {table!r}: not a label database of this project "
+                                   "(emptied or written by another program?)")
+            have = {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}
+            missing = [c for c in columns if c not in have]
+            if missing:
+                raise ClarifyError(f"{self.path}: table {table!r} has no column {missing[0]!r}")
+
+    def _check_rows(self) -> None:
+        """Every row holds what this module writes (SQLite stores any value in any column: a file edited by
+        hand could hold a text label or an answer to no query, which reads would turn into a traceback or
+        silently leave out)."""
+        for table, column, condition, expected in _ROW_CHECKS:
+            row = self._db.execute(f"SELECT rowid, {column} FROM {table} WHERE NOT ({condition}) LIMIT 1").fetchone()
+            if row is not None:
+                shown = one_line(repr(row[1]), 40)
+                raise ClarifyError(f"{self.path}: table {table!r} row {row[0]}: {column} must be {expected}, "
+                                   f"got {shown}")
+
+    def _check_meta(self, expected: dict[str, str], existing: bool = False) -> None:
         stored = {row["key"]: row["value"] for row in self._db.execute("SELECT key, value FROM meta")}
         for key, value in expected.items():
+            if key not in stored and existing and key in ("schema", "mode"):
+                raise ClarifyError(f"{self.path}: no {key!r} record in table 'meta': not a label database of "
+                                   "this project")
             if key not in stored:
                 self._db.execute("INSERT INTO meta (key, value) VALUES (?, ?)", (key, value))
             elif stored[key] != value:
