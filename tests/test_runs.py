@@ -402,8 +402,9 @@ def test_second_process_is_told_who_holds_the_lock_and_a_killed_holder_is_taken_
             f"{target} is in use by pid {holder.pid}",
             "--marker-arg",
             "since ",
-            "; wait for it or use another --out",
+            f"; wait for it to finish or use another {'folder' if kind == 'dir' else 'file'}",
         )
+        assert "--out" not in str(error.value)  # label serve (--run), label export (a path) have no --out
     finally:
         os.kill(holder.pid, signal.SIGKILL)
         holder.wait()

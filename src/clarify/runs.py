@@ -427,7 +427,9 @@ class RunLock:
             except BlockingIOError:
                 os.close(fd)
                 raise ClarifyError(
-                    f"{self.path} is in use by {_holder_line(self.lock_file)}; wait for it or use another --out"
+                    # No option named: train, sweep, label serve/export/calibrate and data generate lock alike.
+                    f"{self.path} is in use by {_holder_line(self.lock_file)}; wait for it to finish or use "
+                    f"another {'folder' if self.directory else 'file'}"
                 ) from None
             except OSError as error:
                 os.close(fd)
