@@ -2,9 +2,9 @@
 
     python benchmarks/collect_results.py SWEEP_DIR results/NAME
 
-Copies ``sweep.json``, ``cells.jsonl`` (``probe.json`` for a probe folder) and, for every finished run (a ``summary.json`` beside its
-``config.json``), ``config.json``, ``summary.json``, ``metrics.jsonl`` and ``labels.npz``; never
-checkpoints, datasets or figures. Run it again as more cells finish: files are overwritten.
+Copies ``sweep.json``, ``cells.jsonl`` (``probe.json`` for a probe folder) and, for every finished
+run (a ``summary.json`` beside its ``config.json``), ``config.json``, ``summary.json``,
+``metrics.jsonl`` and ``labels.npz``; never checkpoints, datasets or figures. Run it again as more cells finish: files are overwritten.
 """
 
 from __future__ import annotations

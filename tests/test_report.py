@@ -182,7 +182,8 @@ def test_runs_of_the_same_seed_are_never_dropped_silently(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 0
     captured = capsys.readouterr()
     table1 = captured.out.split("### Table 3")[0]
-    assert row(table1, "mr") == ["15.00 ± 5.00 [-48.53, 78.53] (2 datasets)"]  # the first grid's seeds, flagged as mixed data
+    # the first grid's seeds, flagged as mixed data
+    assert row(table1, "mr") == ["15.00 ± 5.00 [-48.53, 78.53] (2 datasets)"]
     for seed in (0, 1):
         dropped, kept = tmp_path / "second" / f"mr-{seed}", tmp_path / "first" / f"mr-{seed}"
         line = (f"left out: `{dropped}` (finished, seed {seed} (a different dataset)): "
