@@ -320,6 +320,8 @@ def test_compiled_losses_give_the_same_update():
         batch = _batch(seed=step)
         torch.testing.assert_close(compiled.update(batch), eager.update(batch), rtol=1e-5, atol=1e-6)
     assert compiled._loss_gradients.compiled is not None  # it did not fall back to eager
+    # The one-off compilation is timed at the first compiled call, for summary.json["cost"].
+    assert compiled.compile_s == compiled._loss_gradients.first_call_s > 0 and eager.compile_s == 0.0
     for name, value in compiled.params.items():
         torch.testing.assert_close(value, eager.params[name], rtol=1e-4, atol=1e-6, msg=name)
 

@@ -225,3 +225,54 @@ def test_a_kill_during_policy_learning_resumes_to_the_uninterrupted_curve(datase
     assert resumed["labels"] == reference["labels"]
     evals = [e["step"] for e in RunDir(tmp_path / "cut").read_metrics() if e["event"] == "eval"]
     assert evals == [step for step, _ in reference["policy"]["curve"]]  # each evaluation logged once
+    assert resumed["cost"]["resumed"] and not reference["cost"]["resumed"]  # the cost covers this process only
+
+
+def test_stopwatch_counts_a_nested_section_once(monkeypatch):
+    import time
+
+    from clarify.pipeline import Stopwatch
+
+    clock = iter([0.0, 1.0, 4.0, 10.0])  # outer opens, inner opens, inner closes, outer closes
+    monkeypatch.setattr(time, "perf_counter", lambda: next(clock))
+    watch = Stopwatch()
+    with watch.section("outer"), watch.section("inner"):
+        pass
+    assert watch.seconds == {"inner": 3.0, "outer": 7.0}
+    watch.move("outer", "compile", 10.0)  # never more than the source holds
+    assert watch.seconds == {"inner": 3.0, "outer": 0.0, "compile": 7.0}
+
+
+def _cost_parts(cost: dict) -> dict[str, float]:
+    """Every seconds field of summary.json["cost"], flattened (``rounds.encoder_s``, ...)."""
+    parts = {}
+    for key, value in cost.items():
+        if isinstance(value, dict):
+            parts |= {f"{key}.{k}": v for k, v in value.items() if k.endswith("_s")}
+        elif key.endswith("_s") and key != "total_s":
+            parts[key] = value
+    return parts
+
+
+@pytest.mark.parametrize("method", ["mr", "clarify"])
+def test_summary_says_where_the_time_went(dataset_path, tmp_path, method):
+    path, _ = dataset_path
+    config = resolve("smoke", {"task": "dial-turn", "method": method})
+    summary = Run(config, path, tmp_path / method, progress=False).execute()
+    RunDir(tmp_path / method).read_summary()  # the schema check accepts it
+    cost = summary["cost"]
+    parts = _cost_parts(cost)
+    assert set(parts) == {"load_s", "relabel_s", "other_s", "rounds.selection_s", "rounds.teacher_s",
+                          "rounds.encoder_s", "rounds.reward_s", "rounds.diagnostics_s", "rounds.checkpoints_s",
+                          "policy.compile_s", "policy.updates_s", "policy.evaluation_s", "policy.checkpoints_s"}
+    assert all(v >= 0 for v in parts.values()), parts
+    # Every second counted once: what ran inside execute() fits in wall_time_s (rounded to 0.1 s), all of it in total_s.
+    inside = sum(v for k, v in parts.items() if k not in ("load_s", "other_s"))
+    assert inside <= summary["wall_time_s"] + 0.1
+    assert sum(parts.values()) <= cost["total_s"] + 0.01
+    assert cost["rounds"]["closed"] == 2 and not cost["resumed"]
+    for section in ("load_s", "rounds.selection_s", "rounds.teacher_s", "rounds.reward_s", "relabel_s",
+                    "policy.updates_s", "policy.evaluation_s"):
+        assert parts[section] > 0, section
+    assert parts["policy.compile_s"] == 0.0  # the smoke profile's 200 updates are not compiled (compile auto)
+    assert (parts["rounds.encoder_s"] > 0) == (method == "clarify")  # mr has no encoder

@@ -14,12 +14,17 @@ leaves no file. ``Run.execute()`` then locks the run directory and runs or resum
   ``metrics.jsonl`` so each round and evaluation appears once; a finished run answers with its
   summary, but only for the same config and dataset content.
 
+``summary.json["cost"]`` says where this process's wall-clock time went (``Stopwatch`` sections, see
+``Run.cost_breakdown``; docs/performance.md).
+
 The pipeline knows no method by name: the method's parts decide what happens in each phase.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +81,64 @@ def reward_quality(model: RewardModel, teacher: ScriptedTeacher, pairs: np.ndarr
     return out
 
 
+class Stopwatch:
+    """Wall-clock seconds (``time.perf_counter``) per named section, summed over every time it ran.
+
+    Each second is counted once: a section that runs inside another is taken out of the outer one,
+    so the sections add up to at most the time they span.
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._inner: list[float] = []
+        """For each open section, innermost last: the seconds of the sections that ran inside it."""
+
+    @contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        start = time.perf_counter()
+        self._inner.append(0.0)
+        try:
+            yield
+        finally:
+            elapsed = time.perf_counter() - start
+            self.add(name, elapsed - self._inner.pop())
+            if self._inner:
+                self._inner[-1] += elapsed
+
+    def add(self, name: str, seconds: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+
+    def move(self, source: str, target: str, seconds: float) -> None:
+        """Count ``seconds`` of ``source``'s time (at most all of it) as ``target``'s."""
+        seconds = min(max(seconds, 0.0), self[source])
+        self.add(source, -seconds)
+        self.add(target, seconds)
+
+    def __getitem__(self, name: str) -> float:
+        return self.seconds.get(name, 0.0)
+
+
+COST_SECTIONS = {
+    "load_s": "load",
+    "rounds": {
+        "selection_s": "rounds.selection",
+        "teacher_s": "rounds.teacher",
+        "encoder_s": "rounds.encoder",
+        "reward_s": "rounds.reward",
+        "diagnostics_s": "rounds.diagnostics",
+        "checkpoints_s": "rounds.checkpoints",
+    },
+    "relabel_s": "relabel",
+    "policy": {
+        "compile_s": "policy.compile",
+        "updates_s": "policy.updates",
+        "evaluation_s": "policy.evaluation",
+        "checkpoints_s": "policy.checkpoints",
+    },
+}
+"""``summary.json["cost"]``'s fields -> the ``Stopwatch`` section each reports (docs/performance.md)."""
+
+
 def minmax(x: np.ndarray) -> np.ndarray:
     lo, hi = float(x.min()), float(x.max())
     return ((x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)).astype(np.float32)
@@ -93,28 +156,38 @@ class Run:
         progress: bool = True,
         profile: str | None = None,
     ):
+        self._started = time.perf_counter()
+        self.cost = Stopwatch()
+        """Where this process's time went (``summary.json["cost"]``)."""
+        self._rounds_closed_here = 0
+        self._resumed = False
         # Everything a user can get wrong is checked here, before anything is written.
         self.config, self.profile, self.progress = config, profile, progress
         self.spec = get_task(config.task)
         self.method = get_method(config.method)
         self.dataset_path = Path(dataset_path)
-        self.dataset = load_dataset(self.dataset_path)
-        if self.dataset.task != self.spec.name:
-            raise ClarifyError(
-                f"{self.dataset_path}: dataset is for task {self.dataset.task!r}, "
-                f"but the run asks for {self.spec.name!r}"
+        with self.cost.section("load"):  # the dataset and every part of the method
+            self.dataset = load_dataset(self.dataset_path)
+            if self.dataset.task != self.spec.name:
+                raise ClarifyError(
+                    f"{self.dataset_path}: dataset is for task {self.dataset.task!r}, "
+                    f"but the run asks for {self.spec.name!r}"
+                )
+            self.dir = RunDir(out_dir)
+            self.budget = feedback_budget(config.task, config.feedback)
+            self.seeds = Seeds(config.seed)
+            self.view = self.dataset.view()
+            self.segments = SegmentIndex.of(self.view, config.segment_length)
+            self.rngs = {"selection": self.seeds.rng("selection"), "teacher": self.seeds.rng("teacher")}
+            self.scripted_teacher = ScriptedTeacher(
+                self.dataset, self.segments, config.teacher, self.rngs["teacher"]
             )
-        self.dir = RunDir(out_dir)
-        self.budget = feedback_budget(config.task, config.feedback)
-        self.seeds = Seeds(config.seed)
-        self.view = self.dataset.view()
-        self.segments = SegmentIndex.of(self.view, config.segment_length)
-        self.rngs = {"selection": self.seeds.rng("selection"), "teacher": self.seeds.rng("teacher")}
-        self.scripted_teacher = ScriptedTeacher(self.dataset, self.segments, config.teacher, self.rngs["teacher"])
-        self.teacher = teacher or self.scripted_teacher
-        self.parts: Parts = build_parts(
-            self.method, Ingredients(config, self.view, self.segments, self.scripted_teacher, self.seeds), self.budget
-        )
+            self.teacher = teacher or self.scripted_teacher
+            self.parts: Parts = build_parts(
+                self.method,
+                Ingredients(config, self.view, self.segments, self.scripted_teacher, self.seeds),
+                self.budget,
+            )
         self.buffer = PreferenceBuffer()
         self.round_index = 0
         """The round being asked (rounds before it are closed or, after a kill, about to be)."""
@@ -142,6 +215,10 @@ class Run:
     # -- state on disk ----------------------------------------------------------------------
     def _save_progress(self) -> None:
         """The loop's progress (small; after every proposal and answer): labels, RNGs, protocol, pending batch."""
+        with self.cost.section("rounds.checkpoints"):
+            self._write_progress()
+
+    def _write_progress(self) -> None:
         parts = self.parts
         state = {
             "round": self.round_index,
@@ -157,14 +234,15 @@ class Run:
     def _save_models(self) -> None:
         """The models after the last closed round (larger; once per round)."""
         parts = self.parts
-        self.dir.save_checkpoint(
-            MODELS_CHECKPOINT,
-            {
-                "closed_rounds": self.closed_rounds,
-                "reward": parts.reward.state_dict() if parts.reward else None,
-                "encoder": parts.encoder.state_dict() if parts.encoder else None,
-            },
-        )
+        with self.cost.section("rounds.checkpoints"):
+            self.dir.save_checkpoint(
+                MODELS_CHECKPOINT,
+                {
+                    "closed_rounds": self.closed_rounds,
+                    "reward": parts.reward.state_dict() if parts.reward else None,
+                    "encoder": parts.encoder.state_dict() if parts.encoder else None,
+                },
+            )
 
     def _restore(self) -> None:
         """Continue from the checkpoints: the models of the last closed round, then the loop's progress."""
@@ -188,6 +266,7 @@ class Run:
             lambda r: r.get("event") == "round" and r.get("round", -1) >= self.closed_rounds
         )
         if models is not None or progress is not None:  # a kill before the first answer resumes too
+            self._resumed = True
             self.dir.log(
                 "resume",
                 closed_rounds=self.closed_rounds,
@@ -225,10 +304,11 @@ class Run:
                 embed=parts.encoder.embed if parts.encoder else None,
             )
             remaining = self._round_target() - self._answered_in_round()
-            self._pending = np.asarray(
-                parts.feedback.propose(context, self.rngs["selection"], remaining, first_round=self.round_index == 0),
-                np.int64,
-            ).reshape(-1, 2)
+            with self.cost.section("rounds.selection"):
+                proposed = parts.feedback.propose(
+                    context, self.rngs["selection"], remaining, first_round=self.round_index == 0
+                )
+            self._pending = np.asarray(proposed, np.int64).reshape(-1, 2)
             self._save_progress()
         return self._pending
 
@@ -261,15 +341,20 @@ class Run:
         encoder_losses = {}
         if parts.encoder is not None:
             steps = cfg.encoder.n_init_steps if r == 0 else cfg.encoder.n_emb_steps
-            encoder_losses = parts.encoder.train(self.buffer, steps)
+            with self.cost.section("rounds.encoder"):
+                encoder_losses = parts.encoder.train(self.buffer, steps)
         reward_stats = {}
         if parts.reward is not None and (parts.reward.trains_every_round or self.budget_spent):
-            reward_stats = parts.reward.train(*parts.feedback.training_pairs(self.buffer.queries, self.buffer.label))
-            self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
+            with self.cost.section("rounds.reward"):
+                pairs = parts.feedback.training_pairs(self.buffer.queries, self.buffer.label)
+                reward_stats = parts.reward.train(*pairs)
+            with self.cost.section("rounds.diagnostics"):
+                self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
         quality = self.quality or {"pair_accuracy": None, "return_spearman": None}
         diagnostics = {}
         if parts.encoder is not None:
-            diagnostics = self._embedding_diagnostics(parts.encoder.embed)
+            with self.cost.section("rounds.diagnostics"):
+                diagnostics = self._embedding_diagnostics(parts.encoder.embed)
         round_labels = self.buffer.label[self.buffer.round == r]
         record = self.dir.log(
             "round",
@@ -288,6 +373,7 @@ class Run:
             self._scalar(f"feedback/{key}", record.get(key), len(self.buffer))
         self.closed_rounds = r + 1
         self.round_index = r + 1
+        self._rounds_closed_here += 1
         self._save_models()
         self._save_progress()
         if self._bar is not None:
@@ -336,39 +422,57 @@ class Run:
         )
         try:
             while (queries := self.pending()) is not None:
-                self.answer(self.teacher.label(queries))
+                with self.cost.section("rounds.teacher"):
+                    labels = self.teacher.label(queries)
+                self.answer(labels)
         finally:
             self._bar.close()
             self._bar = None
         if parts.encoder is not None:
-            save_torch(self.dir.checkpoints / "encoder.pt", parts.encoder.state_dict())
+            with self.cost.section("rounds.checkpoints"):
+                save_torch(self.dir.checkpoints / "encoder.pt", parts.encoder.state_dict())
         if parts.reward is None:  # the method learns its policy from the labels (OPPO)
             return no_reward
-        save_torch(self.dir.checkpoints / "reward.pt", parts.reward.state_dict())
+        with self.cost.section("rounds.checkpoints"):
+            save_torch(self.dir.checkpoints / "reward.pt", parts.reward.state_dict())
         if self.quality is None:  # resumed with every round already closed
-            self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
+            with self.cost.section("rounds.diagnostics"):
+                self.quality = reward_quality(parts.reward, self.scripted_teacher, *self._heldout())
         return self.quality
 
     # -- phase 2: policy -----------------------------------------------------------------------
     def learn_policy(self) -> dict:
-        cfg, spec, parts = self.config, self.spec, self.parts
-        rewards = minmax(parts.reward.relabel()) if parts.reward is not None else None
+        cfg, spec, parts, cost = self.config, self.spec, self.parts, self.cost
+        rewards = None
+        if parts.reward is not None:
+            with cost.section("relabel"):
+                rewards = minmax(parts.reward.relabel())
         resume = self.dir.load_checkpoint(POLICY_CHECKPOINT)
         resumed_step = int(resume["step"]) if resume else 0
+        self._resumed = self._resumed or resume is not None
         self.dir.drop_metrics(lambda r: r.get("event") == "eval" and r.get("step", 0) > resumed_step)
 
         def on_checkpoint(state: dict) -> None:
-            self.dir.save_checkpoint(POLICY_CHECKPOINT, state)
+            with cost.section("policy.checkpoints"):
+                self.dir.save_checkpoint(POLICY_CHECKPOINT, state)
 
         def on_eval(step: int, score: float, losses: dict) -> None:
-            self.dir.log("eval", step=step, score=score, **{f"policy_{k}": v for k, v in losses.items()})
-            self._scalar(f"policy/{spec.metric}", score, step)
+            with cost.section("policy.evaluation"):
+                self.dir.log("eval", step=step, score=score, **{f"policy_{k}": v for k, v in losses.items()})
+                self._scalar(f"policy/{spec.metric}", score, step)
 
         # Every evaluation plays the same seeded episodes; a Metaworld episode may stop at its
         # first success (the success rate is unchanged).
-        with PolicyEvaluator(
-            spec, cfg.iql.eval_episodes, seed=self.seeds.int("evaluation"), stop_on_success=True
-        ) as evaluate:
+        with cost.section("policy.evaluation"):  # building the environments
+            evaluator = PolicyEvaluator(
+                spec, cfg.iql.eval_episodes, seed=self.seeds.int("evaluation"), stop_on_success=True
+            )
+
+        def evaluate(policy: Any) -> float:
+            with cost.section("policy.evaluation"):
+                return evaluator(policy)
+
+        with evaluator, cost.section("policy.updates"):  # all of learn() that no inner section claims
             result = parts.policy.learn(
                 rewards,
                 self.buffer.queries,
@@ -379,7 +483,9 @@ class Run:
                 on_checkpoint=on_checkpoint,
                 progress=self.progress,
             )
-        save_torch(self.dir.checkpoints / "policy.pt", result.policy.state_dict())
+        cost.move("policy.updates", "policy.compile", result.compile_s)
+        with cost.section("policy.checkpoints"):
+            save_torch(self.dir.checkpoints / "policy.pt", result.policy.state_dict())
         curve = [[int(s), float(v)] for s, v in result.curve]
         last5 = [v for _, v in curve[-5:]]
         return {"metric": spec.metric, "last5_mean": float(np.mean(last5)) if last5 else None, "curve": curve}
@@ -422,11 +528,30 @@ class Run:
                 "policy": policy,
                 "precision": self._precision(),
                 "wall_time_s": round(time.time() - start, 1),
+                "cost": self.cost_breakdown(),
             }
             save_npz(self.dir.labels, **self.buffer.state_dict())
             self.dir.write_summary(summary)
             self.dir.log("finished", wall_time_s=summary["wall_time_s"])
             return summary
+
+    def cost_breakdown(self) -> dict:
+        """Seconds of this process's work by section (``COST_SECTIONS``), from ``Run(...)`` to now.
+
+        ``total_s`` also holds the run's start (lock, config check, writers) and any time no section
+        claims (``other_s``); ``resumed`` says earlier processes did part of the run, whose time is not
+        counted here.
+        """
+
+        def seconds(fields: dict) -> dict:
+            return {k: seconds(v) if isinstance(v, dict) else round(self.cost[v], 6) for k, v in fields.items()}
+
+        total = time.perf_counter() - self._started
+        counted = sum(self.cost.seconds.values())
+        breakdown = seconds(COST_SECTIONS)
+        breakdown["rounds"]["closed"] = self._rounds_closed_here
+        return {**breakdown, "other_s": round(max(total - counted, 0.0), 6), "total_s": round(total, 6),
+                "resumed": self._resumed}
 
     def _precision(self) -> dict:
         """What each model computed in (the paper profile is fp32 everywhere)."""

@@ -215,6 +215,12 @@ SUMMARY_SCHEMA: Schema = {
     "reward": "object", "reward.pair_accuracy": "number|null", "reward.return_spearman": "number|null",
     "policy": "object", "policy.metric": "str", "policy.last5_mean": "number|null", "policy.curve?": "list",
     "precision?": "object", "wall_time_s": "number",
+    # Where the time went (docs/performance.md); summaries written before it existed have none.
+    "cost?": "object", "cost.load_s": "number", "cost.rounds": "object", "cost.rounds.selection_s": "number",
+    "cost.rounds.teacher_s": "number", "cost.rounds.encoder_s": "number", "cost.rounds.reward_s": "number",
+    "cost.rounds.diagnostics_s": "number", "cost.relabel_s": "number", "cost.policy": "object",
+    "cost.policy.compile_s": "number", "cost.policy.updates_s": "number", "cost.policy.evaluation_s": "number",
+    "cost.total_s": "number",
 }
 """``summary.json`` as the pipeline writes it (what ``clarify report`` and ``clarify sweep`` read back)."""
 CONFIG_SCHEMA: Schema = {

@@ -39,6 +39,8 @@ class PolicyResult:
     policy: Policy
     curve: list[tuple[int, float]] = field(default_factory=list)
     """``(update, score)`` after every evaluation."""
+    compile_s: float = 0.0
+    """Seconds ``learn`` spent on one-off compilation (``torch.compile``'s first call); 0 when nothing compiled."""
 
 
 class PolicyLearner(Protocol):

@@ -577,6 +577,14 @@ class FastIQL(StackedIQL):
     def _make_optimizer(self, groups: list[dict]) -> Any:
         return _FusedAdam(groups, self.device)
 
+    @property
+    def compile_s(self) -> float:
+        """Seconds the one-off ``torch.compile`` of the loss gradients took so far (0 when not compiled)."""
+        compiled = self._loss_gradients
+        if not isinstance(compiled, _CompiledOrEager) or compiled.first_call_s is None:
+            return 0.0
+        return compiled.first_call_s
+
     @torch.inference_mode()  # no autograd here: skipping its dispatch bookkeeping saves ~2 us per op
     def update(self, batch: torch.Tensor) -> torch.Tensor:
         return super().update(batch)
@@ -603,14 +611,22 @@ class _CompiledOrEager:
 
     def __init__(self, fn: Callable):
         self.fn, self.compiled = fn, torch.compile(fn, dynamic=False)
+        self.first_call_s: float | None = None
+        """Seconds of the first compiled call: tracing and code generation (plus one call's work, or
+        the failed attempt when compilation fails); None before it."""
 
     def __call__(self, *args, **kwargs):
         if self.compiled is not None:
+            first = self.first_call_s is None
+            start = time.perf_counter()
             try:
                 return self.compiled(*args, **kwargs)
             except Exception as error:  # noqa: BLE001 - any compiler failure: run eagerly instead
                 warnings.warn(f"torch.compile failed, running the IQL losses eagerly: {error!r:.300}", stacklevel=2)
                 self.compiled = None
+            finally:
+                if first:
+                    self.first_call_s = time.perf_counter() - start
         return self.fn(*args, **kwargs)
 
 
@@ -807,6 +823,8 @@ class IQLResult:
     """Training throughput of this call, evaluation time excluded (a one-off ``torch.compile`` included)."""
     train_time_s: float = 0.0
     eval_time_s: float = 0.0
+    compile_time_s: float = 0.0
+    """Seconds of this call's one-off ``torch.compile`` (its first compiled update; inside ``train_time_s``)."""
     matmul_dtype: str = "float32"
     """Hidden-layer matmul precision the learner ran with: "float32" or "bfloat16"."""
     resumed_from: int = 0
@@ -939,6 +957,7 @@ def train_iql(
         updates_per_s=trained / train_time if trained > 0 and train_time > 0 else float("nan"),
         train_time_s=train_time,
         eval_time_s=eval_time,
+        compile_time_s=float(getattr(learner, "compile_s", 0.0)),
         matmul_dtype=str(getattr(learner, "matmul_dtype", torch.float32)).removeprefix("torch."),
         resumed_from=start,
     )

@@ -38,4 +38,4 @@ class IQLLearner:
             progress=progress, resume=resume, on_checkpoint=on_checkpoint,
         )
         self.matmul_dtype = getattr(result, "matmul_dtype", None)
-        return PolicyResult(result.policy, [(int(s), float(v)) for s, v in result.curve])
+        return PolicyResult(result.policy, [(int(s), float(v)) for s, v in result.curve], result.compile_time_s)
