@@ -212,6 +212,21 @@ CASES: dict[str, Case] = {
         expect="dial-turn.h5\n  task          dial-turn  (source scripted",
         slow=True,
     ),
+    # -- docs/performance.md -------------------------------------------------------------------------
+    "clarify train --task dial-turn --method mr --dataset dial-turn.h5 --profile long --out runs/dial-turn-mr": Case(
+        "run",
+        "the small dataset, profile smoke (long trains for minutes)",
+        (("dial-turn.h5", "{data}"), ("long", "smoke")),
+        expect="labels     100 (",
+        slow=True,
+    ),
+    "clarify report runs": Case(
+        "run",
+        "the committed baselines sweep (copied) stands in for runs/, which holds a run only after the case "
+        "above; its summaries predate the breakdown, so the cost table shows n/a",
+        (("runs", "baselines"),),
+        expect="### Cost per run (seconds)",
+    ),
     # -- docs/labelling.md ---------------------------------------------------------------------------
     "clarify label serve --run runs/human-walker --task walker-walk --method clarify --dataset data/walker-walk.h5 "
     "--feedback 100 --query-batch 20": Case("parse", "serves the labelling page until stopped"),

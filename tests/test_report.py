@@ -120,7 +120,7 @@ def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):
         fake_run(tmp_path / f"density/{seed}", method="clarify", seed=seed, score=4.0, feedback=500,
                  settings={"selection": {"selector": "density"}})
     tables = {t.name: t for t in write_report(tmp_path, paper=True).tables}
-    assert set(tables) == {"table1", "table2", "table3", "table4", "table6", "status"}
+    assert set(tables) == {"table1", "table2", "table3", "table4", "table6", "cost", "status"}
     budget = tables["table2"].markdown()
     assert "| 100 |  | 10.00 ± 0.00 (paper 49.50 ± 10.16) | 30.00 ± 0.00 (paper 59.50 ± 4.67) |" in budget
     components = tables["table6"].markdown()
@@ -209,6 +209,8 @@ BAD_FILES = {
                      "summary.json: field 'policy.last5_mean' must be a finite number or null, got \"55\""),
     "missing labels": ("summary.json", lambda p: _edit(p, lambda s: s.pop("labels")),
                        "summary.json: missing field 'labels'"),
+    "cost without rounds": ("summary.json", lambda p: _edit(p, lambda s: s.update(cost={"load_s": 1.0})),
+                            "summary.json: missing field 'cost.rounds'"),
     "config seed string": ("config.json", lambda p: _edit(p, lambda c: c.update(seed="1")),
                            "config.json: field 'seed' must be an integer, got \"1\""),
     "config a list": ("config.json", lambda p: p.write_text("[1]"),
@@ -249,3 +251,39 @@ def test_a_sweep_file_of_the_wrong_shape_is_one_line_for_report_and_sweep(tmp_pa
         assert main(argv) == 2, argv
         assert capsys.readouterr().err == f"clarify: error: {tmp_path / message}\n", argv
     assert (tmp_path / "sweep.json").read_text() == before and not (tmp_path / "report").exists()
+
+
+def _cost(load=1.0, selection=2.0, encoder=0.0, updates=10.0, evaluation=4.0, resumed=False) -> dict:
+    """summary.json["cost"] as the pipeline writes it."""
+    rounds = {"selection_s": selection, "teacher_s": 0.5, "encoder_s": encoder, "reward_s": 3.0,
+              "diagnostics_s": 1.0, "checkpoints_s": 0.1, "closed": 2}
+    policy = {"compile_s": 0.0, "updates_s": updates, "evaluation_s": evaluation, "checkpoints_s": 0.2}
+    parts = load + sum(v for k, v in rounds.items() if k != "closed") + 0.25 + sum(policy.values())
+    return {"load_s": load, "rounds": rounds, "relabel_s": 0.25, "policy": policy, "other_s": 0.05,
+            "total_s": parts + 0.05, "resumed": resumed}
+
+
+def test_the_cost_table_shows_mean_seconds_per_section_and_n_a_without_a_breakdown(tmp_path, capsys):
+    for seed, (updates, evaluation) in enumerate([(10.0, 4.0), (20.0, 6.0)]):
+        run = fake_run(tmp_path / f"mr-{seed}", method="mr", seed=seed)
+        _edit(run / "summary.json", lambda s: s.update(cost=_cost(updates=updates, evaluation=evaluation)))
+        run = fake_run(tmp_path / f"clarify-{seed}", method="clarify", seed=seed)
+        _edit(run / "summary.json", lambda s: s.update(cost=_cost(encoder=30.0, resumed=seed == 1)))
+    fake_run(tmp_path / "oprl-0", method="oprl")  # a summary from before the breakdown
+    fake_run(tmp_path / "clarify-2", method="clarify", seed=2, status="unfinished")
+    assert main(["report", str(tmp_path)]) == 0
+    markdown = capsys.readouterr().out.split("### Cost per run (seconds)")[1].split("###")[0]
+    header = [c.strip() for c in markdown.strip().splitlines()[0].strip("|").split("|")]
+    assert header == ["Task", "Method", "Skip rate", "Labels", "Seeds", "Load", "Selection", "Teacher", "Encoder",
+                      "Reward", "Diagnostics", "Relabel", "Compile", "Updates", "Evaluation", "Total"]
+    # Load 1, selection 2, teacher 0.5, encoder, reward 3, diagnostics 1, relabel 0.25, compile 0, updates, evaluation
+    assert row(markdown, "mr") == ["0.5", "100", "2/2", "1.00", "2.00", "0.50", "0.00", "3.00", "1.00", "0.25",
+                                   "0.00", "15.0", "5.00", "28.1"]  # total: (22.1 + 34.1) / 2
+    assert row(markdown, "clarify")[2:5] == ["2/3 (1 resumed)", "1.00", "2.00"]  # seed 2 has not finished
+    assert row(markdown, "clarify")[6] == "30.0"
+    assert row(markdown, "oprl")[2:] == ["0/1", *["n/a"] * 11]
+    with open(tmp_path / "report" / "cost.csv") as f:
+        csv_rows = {(r["row"], r["column"]): r for r in csv.DictReader(f)}
+    updates = csv_rows[("mr ε=0.5", "policy.updates_s")]
+    assert (float(updates["mean"]), float(updates["std"]), updates["seeds_finished"]) == (15.0, 5.0, "2")
+    assert csv_rows[("oprl ε=0.5", "total_s")]["status"] == "n/a" and csv_rows[("oprl ε=0.5", "total_s")]["mean"] == ""

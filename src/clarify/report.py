@@ -850,6 +850,69 @@ def table6(records: list[RunRecord], paper: bool) -> Table | None:
         label=label, reference=lambda v, t: TABLE6.get(v, {}).get(t))
 
 
+COST_COLUMNS = (
+    ("Load", "load_s"), ("Selection", "rounds.selection_s"), ("Teacher", "rounds.teacher_s"),
+    ("Encoder", "rounds.encoder_s"), ("Reward", "rounds.reward_s"), ("Diagnostics", "rounds.diagnostics_s"),
+    ("Relabel", "relabel_s"), ("Compile", "policy.compile_s"), ("Updates", "policy.updates_s"),
+    ("Evaluation", "policy.evaluation_s"), ("Total", "total_s"),
+)
+"""Columns of the cost table: header -> field of ``summary.json["cost"]`` (docs/performance.md)."""
+
+
+def _cost_seconds(record: RunRecord, dotted: str) -> float | None:
+    node: Any = (record.summary or {}).get("cost")
+    for name in dotted.split("."):
+        node = node.get(name) if isinstance(node, dict) else None
+    return _number(node)
+
+
+def _seconds_text(seconds: float) -> str:
+    return f"{seconds:.2f}" if seconds < 10 else f"{seconds:.1f}" if seconds < 100 else f"{seconds:.0f}"
+
+
+def cost_table(records: list[RunRecord], paper: bool = False) -> Table | None:
+    """Where each cell's time went: mean seconds per section over its finished seeds (``summary.json["cost"]``)."""
+    groups: dict[tuple, list[RunRecord]] = {}
+    for record in records:
+        asks = _asks_queries(record.method, records)
+        key = (_task_order(record.task), _method_order(record.method), record.variant,
+               record.skip_rate if asks else None, record.budget if asks else None)
+        groups.setdefault(key, []).append(record)
+    if not groups:
+        return None
+    header = ["Task", "Method", "Skip rate", "Labels", "Seeds", *(name for name, _ in COST_COLUMNS)]
+    rows, csv_rows = [], []
+    for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], -1.0 if k[3] is None else k[3], k[4] or 0)):
+        (_, task), (_, method), variant, skip, budget = key
+        by_seed: dict[int, RunRecord] = {}
+        for record in groups[key]:  # one run per seed, a finished one first (as the other tables)
+            kept = by_seed.get(record.seed)
+            if kept is None or (record.status == "finished" and kept.status != "finished"):
+                by_seed[record.seed] = record
+        finished = [r for r in by_seed.values() if r.status == "finished"]
+        measured = [r for r in finished if _cost_seconds(r, "total_s") is not None]
+        resumed = sum(bool((r.summary or {}).get("cost", {}).get("resumed")) for r in measured)
+        seeds = f"{len(measured)}/{len(by_seed)}" + (f" ({resumed} resumed)" if resumed else "")
+        label = _row_label(method, variant)
+        row = [task, label, "-" if skip is None else f"{skip:g}", "-" if budget is None else str(budget), seeds]
+        for _, field_name in COST_COLUMNS:
+            values = [v for r in measured if (v := _cost_seconds(r, field_name)) is not None]
+            mean = float(np.mean(values)) if values else None
+            row.append("n/a" if mean is None else _seconds_text(mean))
+            csv_rows.append({"table": "cost", "block": task, "row": label if skip is None else f"{label} ε={skip:g}",
+                             "column": field_name, "mean": mean, "std": float(np.std(values)) if values else None,
+                             "seeds_finished": len(values), "seeds_asked": len(by_seed),
+                             "failed": sum(r.status == "failed" for r in by_seed.values()),
+                             "unfinished": sum(r.status == "unfinished" for r in by_seed.values()),
+                             "status": "finished" if values else "n/a"})
+        rows.append(row)
+    notes = ["Mean wall-clock seconds over the finished seeds that recorded a breakdown (Seeds: those / seeds "
+             "found); n/a: none did (a summary from before the breakdown, or no finished run). Rounds: all label "
+             "rounds together. A resumed run counts its last process only. docs/performance.md says what each "
+             "section holds."]
+    return Table("cost", "Cost per run (seconds)", header, rows, csv_rows, notes)
+
+
 def status_table(records: list[RunRecord]) -> Table:
     """Counts by state, and each failed run with its error."""
     counts = {s: sum(r.status == s for r in records) for s in ("finished", "unfinished", "failed", "missing")}
@@ -904,7 +967,8 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
     records, _ = collect_runs(root, skip=(out,))
-    tables = [t for build in (table1, table2, table3, table4, table6) if (t := build(records, paper)) is not None]
+    builds = (table1, table2, table3, table4, table6, cost_table)
+    tables = [t for build in builds if (t := build(records, paper)) is not None]
     if (human := human_table(records)) is not None:
         tables.append(human)
     tables.append(status_table(records))
