@@ -4,7 +4,8 @@
 
 Copies ``sweep.json``, ``cells.jsonl`` (``probe.json`` for a probe folder) and, for every finished
 run (a ``summary.json`` beside its ``config.json``), ``config.json``, ``summary.json``,
-``metrics.jsonl`` and ``labels.npz``; never checkpoints, datasets or figures. Run it again as more cells finish: files are overwritten.
+``metrics.jsonl`` and ``labels.npz``; never checkpoints, datasets or figures. Run it again as more
+cells finish: files are overwritten.
 """
 
 from __future__ import annotations
