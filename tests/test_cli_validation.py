@@ -200,6 +200,12 @@ def test_long_profile_is_fast_with_longer_policy_learning():
     assert long.iql.num_updates > fast.iql.num_updates and long.iql.eval_episodes > fast.iql.eval_episodes
 
 
+def test_the_candidate_pool_is_the_authors_in_the_paper_profile_and_the_measured_one_on_cpu():
+    # Issue 21.5: the CLARIFY authors draw 10 x M candidates (large_batch = 10); the CPU tables used 20 x M.
+    assert resolve("paper").selection.candidates_per_query == 10
+    assert resolve("fast").selection.candidates_per_query == resolve("long").selection.candidates_per_query == 20
+
+
 def test_paper_profile_computes_in_fp32_and_fast_may_use_bf16():
     paper, fast = resolve("paper"), resolve("fast")
     assert paper.iql.matmul_precision == "float32" and paper.encoder.bf16 == "off"

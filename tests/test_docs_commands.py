@@ -67,10 +67,11 @@ def readme_table_rows() -> tuple[str, ...]:
 CASES: dict[str, Case] = {
     # -- README: Commands --------------------------------------------------------------------------
     "clarify tasks [--json]": Case("run", "instant", expect='"name": "dial-turn"'),
-    "clarify data generate TASK --source scripted [--quality Q] [--episodes N] [--seed S] --out FILE": Case(
+    "clarify data generate TASK --source scripted|coherent [--quality Q] [--episodes N] [--seed S] --out FILE": Case(
         "run",
-        f"{EPISODES} episodes instead of the full size (300 a quality unit), at quality 1.0",
-        (("TASK", "dial-turn"), ("Q", "1.0"), ("N", str(EPISODES)), ("S", "1"), ("FILE", "synopsis.h5")),
+        f"{EPISODES} episodes instead of the full size (300 a quality unit), at quality 1.0; the newer source",
+        (("TASK", "dial-turn"), ("scripted|coherent", "coherent"), ("Q", "1.0"), ("N", str(EPISODES)), ("S", "1"),
+         ("FILE", "synopsis.h5")),
         expect=f"transitions   3,000 in {EPISODES} episodes",
         slow=True,
     ),
@@ -87,6 +88,13 @@ CASES: dict[str, Case] = {
         "three small fake LiRE buffers of 1,500 transitions; quality 0.01 keeps 1,000 of each",
         (("DIR", "{lire}"), ("TASK", "dial-turn"), ("Q", "0.01"), ("FILE", "lire.h5")),
         expect="transitions   3,000 in 6 episodes",
+    ),
+    "clarify data probe FILE [--profile long] [--seeds 0,1] [--workers N] [--out DIR] [--json]": Case(
+        "run",
+        "the small dataset; three smoke trainings (one seed, one worker) instead of long ones",
+        (SMALL_DATA, ("long", "smoke"), ("0,1", "0"), ("N", "1"), ("DIR", "probe-out")),
+        expect='"headroom"',
+        slow=True,
     ),
     "clarify data info FILE [--json]": Case(
         "run", "the small dataset", (SMALL_DATA,), expect=f'"episodes": {EPISODES}', slow=True

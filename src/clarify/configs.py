@@ -254,8 +254,8 @@ class SelectionConfig:
 
     selector: SelectorName = ""
     """Override the method's selector: uniform, disagreement, rejection, density ("" = the method's own)."""
-    candidates_per_query: int = 20
-    """Candidate pool size as a multiple of the query batch M (pool = M x this)."""
+    candidates_per_query: int = 10
+    """Candidate pool size as a multiple of the query batch M (pool = M x this; the authors' large_batch = 10)."""
     n_bins: int = 32
     """n_bin: histogram bins over embedding distance for CLARIFY's rejection sampling (Section 4.3)."""
     after_accept: Literal["disagreement", "random", "weighted"] = "random"
@@ -596,6 +596,8 @@ class RunConfig:
 # The ``fast`` profile's labelling: reward, encoder and baselines sized for minutes on a CPU.
 _FAST_LABELLING: dict[str, Any] = {
     "feedback": 500,
+    # The CPU tables (results/table-cpu, issue 18's sweep) were measured with a 20 x M pool.
+    "selection": {"candidates_per_query": 20},
     "reward": {"epochs": 20, "hidden_dim": 128},
     "encoder": {
         "hidden_dim": 64,
