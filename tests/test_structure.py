@@ -26,7 +26,8 @@ BELOW = {
     "report": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline",
                "sweep", "label_app"},
     "sweep": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
-    "label_app": {"tasks", "data", "feedback", "pipeline"},
+    "probe": {"tasks", "data", "feedback", "reward", "embedding", "selection", "policy", "methods", "pipeline"},
+    "label_app": {"tasks", "data", "feedback", "methods", "pipeline"},
 }
 """What each room may import besides the foundation (rooms not listed, such as cli and demo, may import anything)."""
 
