@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -22,6 +23,7 @@ from clarify.sweep import (
     SWEEP_FILE,
     Progress,
     build_grid,
+    check_cell,
     check_or_write_sweep_file,
     extend_grid,
     parse_list,
@@ -50,14 +52,17 @@ def summaries(root: Path) -> dict[str, float]:
 
 
 def test_grid_names_what_varies_and_runs_queryless_methods_once():
-    grid = build_grid(tasks="dial-turn", methods="mr,iql-gt", seeds="0-1", skip_rates="0.5,0.7",
+    grid = build_grid(tasks="dial-turn", methods="clarify,iql-gt", seeds="0-1", skip_rates="0.5,0.7",
                       profile="smoke", sets=["encoder.use_amb_loss=true,false", "iql.num_updates=20"])
     paths = [c.path for c in grid.cells]
-    assert "dial-turn/mr/eps0.7_use_amb_loss=false/seed1" in paths
+    assert "dial-turn/clarify/eps0.7_use_amb_loss=false/seed1" in paths
     assert not any("num_updates" in p for p in paths)  # a fixed override is in the config, not the path
     gt = [c for c in grid.cells if c.method == "iql-gt"]
-    assert sorted((c.seed, c.skip_rate) for c in gt) == [(0, 0.5), (0, 0.5), (1, 0.5), (1, 0.5)]  # 2 amb values
-    assert len(paths) == len(set(paths)) == 2 * 2 * 2 + 4
+    # iql-gt reads neither the skip rate nor the encoder: one cell per seed, at the first of each.
+    assert sorted((c.seed, c.skip_rate, dict(c.overrides)["encoder.use_amb_loss"]) for c in gt) == [
+        (0, 0.5, True), (1, 0.5, True)]
+    assert len(paths) == len(set(paths)) == 2 * 2 * 2 + 2
+    assert "encoder.use_amb_loss changes nothing for iql-gt: one cell per seed there, at its first value" in grid.notes
     assert [c.seed for c in grid.cells] == sorted(c.seed for c in grid.cells)  # seed-major order
     assert all(c.config().iql.num_updates == 20 for c in grid.cells)
 
@@ -94,6 +99,105 @@ def test_a_bad_grid_fails_in_one_line_and_writes_nothing(tmp_path, capsys, optio
     err = capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--methods", "mr,oprl", "--set", "encoder.lambda_amb=0.1,0.2"],
+         "--set encoder.lambda_amb: no method of the grid reads it (mr, oprl: reads no encoder.* setting), so its "
+         "2 values would be the same run"),
+        (["--methods", "lire", "--set", "reward.loss=bt,linear_bt"],
+         "--set reward.loss: no method of the grid reads it (lire: sets reward.loss=linear_bt itself), so its 2 "
+         "values would be the same run"),
+        (["--methods", "bc", "--set", "iql.beta=1,3"],
+         "--set iql.beta: no method of the grid reads it (bc: sets iql.beta=0.0 itself), so its 2 values would be "
+         "the same run"),
+        (["--methods", "iql-gt,iql-zero,bc", "--set", "teacher.rationality=1,2"],
+         "--set teacher.rationality: no method of the grid reads it (iql-gt, iql-zero, bc: asks no queries), so its "
+         "2 values would be the same run"),
+        (["--methods", "iql-gt", "--set", "query_batch=10,20"],
+         "--set query_batch: no method of the grid reads it (iql-gt: asks no queries), so its 2 values would be the "
+         "same run"),
+        (["--methods", "iql-gt", "--set", "selection.n_bins=8,16"],
+         "--set selection.n_bins: no method of the grid reads it (iql-gt: reads no selection.* setting), so its 2 "
+         "values would be the same run"),
+        (["--methods", "oppo", "--set", "iql.num_updates=10,20"],
+         "--set iql.num_updates: no method of the grid reads it (oppo: does not read iql.num_updates), so its 2 "
+         "values would be the same run"),
+        (["--methods", "oppo", "--set", "heldout_pairs=10,20"],
+         "--set heldout_pairs: no method of the grid reads it (oppo: does not read heldout_pairs), so its 2 values "
+         "would be the same run"),
+        (["--methods", "mr,pt", "--set", "listwise.comparisons_per_list=1,100"],
+         "--set listwise.comparisons_per_list: no method of the grid reads it (mr, pt: reads no listwise.* "
+         "setting), so its 2 values would be the same run"),
+        (["--methods", "mr", "--set", "pt.epochs=1,2"],
+         "--set pt.epochs: no method of the grid reads it (mr: reads no pt.* setting), so its 2 values would be the "
+         "same run"),
+        (["--methods", "mr", "--set", "oppo.alpha=0.1,0.5"],
+         "--set oppo.alpha: no method of the grid reads it (mr: reads no oppo.* setting), so its 2 values would be "
+         "the same run"),
+        (["--methods", "mr", "--set", "encoder.segment_length=10,20"],
+         "--set encoder.segment_length: a run always sets it to its segment_length; use --set segment_length=..."),
+        (["--methods", "oppo", "--set", "oppo.context_length=10"],
+         "--set oppo.context_length: a run always sets it to its segment_length; use --set segment_length=..."),
+        (["--methods", "lire", "--set", "selection.selector=uniform"],
+         "cell dial-turn/lire/eps0.5/seed0: method 'lire' does not pick pairs with a selector; selection.selector "
+         "does not apply"),
+    ],
+)
+def test_an_axis_that_changes_nothing_is_refused_before_anything_is_written(tmp_path, capsys, options, message):
+    """Issue 20 item 5: its cells would be identical runs in separate folders; refused by the dry run and the run."""
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--tasks", "dial-turn", "--seeds", "0", "--skip-rates", "0.5", *TINY, *options,
+            "--out", str(out)]
+    for extra in (["--dry-run"], []):
+        assert main([*argv, *extra]) == 2
+        assert capsys.readouterr().err == f"clarify: error: {message}\n"
+        assert not out.exists()
+
+
+def test_an_axis_some_methods_read_runs_once_for_the_others_and_a_fixed_unread_value_is_allowed():
+    grid = build_grid(tasks="dial-turn", methods="mr,oppo,bc", seeds="0", skip_rates="0.5", profile="smoke",
+                      sets=["reward.lr=0.001,0.0003", "iql.eval_episodes=1,2", "encoder.lambda_amb=0.2"])
+    runs = sorted((c.method, dict(c.overrides)["reward.lr"], c.config().iql.eval_episodes) for c in grid.cells)
+    assert runs == [("bc", 0.001, 1), ("bc", 0.001, 2), ("mr", 0.0003, 1), ("mr", 0.0003, 2), ("mr", 0.001, 1),
+                    ("mr", 0.001, 2), ("oppo", 0.001, 1), ("oppo", 0.001, 2)]
+    assert "reward.lr changes nothing for oppo, bc: one cell per seed there, at its first value" in grid.notes
+    assert all(c.config().encoder.lambda_amb == 0.2 for c in grid.cells)  # in the config, harmless, no extra cell
+
+
+def test_a_set_value_that_does_not_reach_the_run_config_is_refused():
+    """The backstop for any setting another one overwrites (built by hand: parse_set refuses the known ones)."""
+    cell = build_grid(tasks="dial-turn", methods="clarify", seeds="0", skip_rates="0.5", profile="smoke").cells[0]
+    cell = dataclasses.replace(cell, overrides=(("encoder.segment_length", 10),))
+    with pytest.raises(ClarifyError, match=r"^cell dial-turn/clarify/eps0.5/seed0: --set encoder.segment_length=10 "
+                                           r"does not reach the run config \(another setting makes it 50\)$"):
+        check_cell(cell)
+
+
+def test_method_settings_match_the_part_factories_of_methods():
+    """configs.METHOD_SETTINGS (torch-free, read by the sweep) says what methods.METHODS' parts read."""
+    from clarify import methods as m
+    from clarify.configs import METHOD_SETTINGS
+
+    reward_reads = {m.mlp_ensemble: {"reward"}, m.linear_bt_ensemble: {"reward"}, m.preference_transformer: {"pt"},
+                    m.ground_truth: set(), m.constant_reward: set(), None: set()}
+    policy_reads = {m.iql: {"iql"}, m.behaviour_cloning: {"iql"}, m.oppo: {"oppo", "iql.eval_episodes"}}
+    forced = {m.linear_bt_ensemble: {"reward.loss": "linear_bt"}, m.behaviour_cloning: {"iql.beta": 0.0}}
+    assert set(METHOD_SETTINGS) == set(m.METHODS)
+    for name, method in m.METHODS.items():
+        sections = reward_reads[method.reward_model] | policy_reads[method.policy]
+        if method.feedback is not None:
+            sections |= {"feedback", "query_batch", "segment_length", "teacher"}
+            sections |= {"listwise"} if method.feedback is m.listwise else {"selection"}
+        if method.reward_model not in (None, m.ground_truth, m.constant_reward) or method.uses_encoder:
+            sections |= {"heldout_pairs", "heldout_segments"}  # the held-out diagnostics
+        if method.uses_encoder:
+            sections |= {"encoder"}
+        settings = METHOD_SETTINGS[name]
+        assert set(settings.reads) == sections, name
+        assert dict(settings.forces) == forced.get(method.reward_model, {}) | forced.get(method.policy, {}), name
 
 
 @pytest.mark.parametrize(

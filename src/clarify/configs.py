@@ -591,6 +591,62 @@ class RunConfig:
         _require(self.device in ("cpu", "cuda"), f"device must be cpu or cuda, got {self.device!r}")
 
 
+# -- which settings each method reads ------------------------------------------------------------
+
+SETTINGS_OF_EVERY_RUN = ("task", "method", "seed", "device")
+"""Settings every method reads."""
+_ASKING = ("feedback", "query_batch", "segment_length", "teacher")
+"""A method that asks queries reads its budget, its rounds, its segments and the teacher's settings."""
+_HELDOUT = ("heldout_pairs", "heldout_segments")
+"""Held-out pairs and segments: the diagnostics of a learnt reward model (and of CLARIFY's encoder)."""
+
+
+@dataclass(frozen=True)
+class MethodSettings:
+    """The settings of a RunConfig that one method of ``clarify.methods.METHODS`` reads, torch-free, so that
+    ``clarify sweep`` can refuse an axis no method of its grid reads (tests/test_sweep.py checks this table
+    against METHODS' part factories)."""
+
+    reads: tuple[str, ...]
+    """Sections ("reward") and single settings ("iql.eval_episodes") read besides SETTINGS_OF_EVERY_RUN."""
+    forces: tuple[tuple[str, Any], ...] = ()
+    """Settings a part factory replaces by its own value whatever the config says."""
+
+    def reads_setting(self, dotted: str) -> bool:
+        """Whether a value of the setting ``dotted`` ("reward.lr") can change this method's run."""
+        if dotted in dict(self.forces):
+            return False
+        return any(dotted == entry or dotted.startswith(f"{entry}.") for entry in (*SETTINGS_OF_EVERY_RUN, *self.reads))
+
+    def why_not(self, dotted: str) -> str:
+        """Why :meth:`reads_setting` is False for ``dotted``, as a phrase ("asks no queries")."""
+        forced = dict(self.forces)
+        if dotted in forced:
+            return f"sets {dotted}={forced[dotted]} itself"
+        section = dotted.split(".")[0]
+        if section in (*_ASKING, *_HELDOUT) and "teacher" not in self.reads:
+            return "asks no queries"
+        if "." in dotted and not any(entry.startswith(f"{section}.") for entry in self.reads):
+            return f"reads no {section}.* setting"
+        return f"does not read {dotted}"
+
+
+METHOD_SETTINGS: dict[str, MethodSettings] = {
+    "mr": MethodSettings((*_ASKING, *_HELDOUT, "reward", "selection", "iql")),
+    "pt": MethodSettings((*_ASKING, *_HELDOUT, "pt", "selection", "iql")),
+    "oprl": MethodSettings((*_ASKING, *_HELDOUT, "reward", "selection", "iql")),
+    # LiRE's reward model is the ensemble with its linear Bradley-Terry loss (Table 10: "Linear").
+    "lire": MethodSettings((*_ASKING, *_HELDOUT, "reward", "listwise", "iql"), forces=(("reward.loss", "linear_bt"),)),
+    # No reward model and no encoder: nothing to check on held-out pairs; the evaluator's episodes are iql's.
+    "oppo": MethodSettings((*_ASKING, "selection", "oppo", "iql.eval_episodes")),
+    "clarify": MethodSettings((*_ASKING, *_HELDOUT, "reward", "encoder", "selection", "iql")),
+    "iql-gt": MethodSettings(("iql",)),
+    "iql-zero": MethodSettings(("iql",)),
+    "bc": MethodSettings(("iql",), forces=(("iql.beta", 0.0),)),
+}
+"""Per method, the settings it reads (the README's "Many runs" section says what a sweep does with the rest)."""
+
+
 # -- profiles ------------------------------------------------------------------------------------
 
 # The ``fast`` profile's labelling: reward, encoder and baselines sized for minutes on a CPU.
@@ -691,6 +747,10 @@ def apply_overrides(config: Any, overrides: dict[str, Any], where: str) -> Any:
         return dataclasses.replace(config, **changes)
     except TypeError as exc:  # e.g. a string where a number belongs, from a hand-edited config.json
         raise ClarifyError(f"{where}: {exc}") from None
+
+
+DERIVED_SETTINGS = {"encoder.segment_length": "segment_length", "oppo.context_length": "segment_length"}
+"""Settings that ``with_segment_length`` always sets from another (a value given for them never reaches a run)."""
 
 
 def with_segment_length(config: RunConfig) -> RunConfig:

@@ -45,7 +45,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clarify.configs import PROFILES, SEED_LIMIT, RunConfig, as_dict, resolve
+from clarify.configs import (
+    DERIVED_SETTINGS,
+    METHOD_SETTINGS,
+    PROFILES,
+    SEED_LIMIT,
+    RunConfig,
+    as_dict,
+    resolve,
+)
 from clarify.errors import ClarifyError
 from clarify.errors import one_line as _one_line
 from clarify.runs import DEFAULT_IGNORE, RunDir, RunLock, Schema, check_schema, jsonable, read_json, write_json
@@ -155,6 +163,9 @@ def parse_set(text: str) -> tuple[str, list]:
     dotted, values = (part.strip() for part in text.split("=", 1))
     if dotted in OWN_OPTIONS:
         raise ClarifyError(f"--set {dotted}: use {OWN_OPTIONS[dotted]} for this axis")
+    if dotted in DERIVED_SETTINGS:
+        source = DERIVED_SETTINGS[dotted]
+        raise ClarifyError(f"--set {dotted}: a run always sets it to its {source}; use --set {source}=...")
     kind = _field_type(dotted)
     return dotted, parse_list(values, f"--set {dotted}", lambda item: _convert(item, kind, dotted))
 
@@ -273,15 +284,12 @@ def _value_tag(value: Any) -> str:
 def expand(blocks: Iterable[Block]) -> list[Cell]:
     """Every cell of the blocks, in seed-major order (so an early stop leaves whole tables with fewer
     seeds), each with its directory. Methods that ask no queries (iql-gt) get one cell per
-    (task, seed, profile, settings) at the first skip rate and budget: those do not change their run."""
+    (task, seed, profile, settings) at the first skip rate and budget: those do not change their run; a method
+    gets one value of each ``--set`` axis it does not read (``configs.METHOD_SETTINGS``)."""
     from clarify.tasks import get_task
 
     cells: dict[tuple, Cell] = {}
     for block in blocks:
-        keys = list(block.sets)
-        combos: list[tuple] = [()]
-        for key in keys:
-            combos = [c + ((key, v),) for c in combos for v in block.sets[key]]
         for task in block.tasks:
             spec = get_task(task)
             source = _default_source(spec.name) if block.source == "auto" else block.source
@@ -292,6 +300,7 @@ def expand(blocks: Iterable[Block]) -> list[Cell]:
                 queries = _asks_queries(method)
                 skip_rates = block.skip_rates if queries else block.skip_rates[:1]
                 budgets = block.feedback if queries else block.feedback[:1]
+                combos = _combinations(_sets_read_by(method, block.sets))
                 for profile in block.profiles:
                     for eps in skip_rates:
                         for budget in budgets:
@@ -302,6 +311,44 @@ def expand(blocks: Iterable[Block]) -> list[Cell]:
                                     cells.setdefault(dataclasses.astuple(cell), cell)
     ordered = sorted(cells.values(), key=lambda c: c.seed)  # stable: the grid's order within a seed
     return _with_paths(ordered)
+
+
+def _sets_read_by(method: str, sets: dict[str, list]) -> dict[str, list]:
+    """``sets`` with each axis that ``method`` does not read cut to its first value (the others would be
+    the same run again)."""
+    settings = METHOD_SETTINGS.get(method)
+    if settings is None:
+        return sets
+    return {key: values if settings.reads_setting(key) else values[:1] for key, values in sets.items()}
+
+
+def _combinations(sets: dict[str, list]) -> list[tuple]:
+    combos: list[tuple] = [()]
+    for key, values in sets.items():
+        combos = [c + ((key, v),) for c in combos for v in values]
+    return combos
+
+
+def unread_axes(blocks: Iterable[Block]) -> list[tuple[str, list[str]]]:
+    """The ``--set`` axes (two or more values) of each block that some of its methods do not read, as
+    (key, those methods); a ClarifyError naming the key and why when none of the block's methods reads it."""
+    found: dict[str, list[str]] = {}
+    for block in blocks:
+        for key, values in block.sets.items():
+            if len(values) < 2:
+                continue  # a fixed value a method ignores changes nothing and makes no extra cell
+            ignoring = [m for m in block.methods if m in METHOD_SETTINGS and not METHOD_SETTINGS[m].reads_setting(key)]
+            if ignoring and len(ignoring) == len(block.methods):
+                reasons: dict[str, list[str]] = {}
+                for method in ignoring:
+                    reasons.setdefault(METHOD_SETTINGS[method].why_not(key), []).append(method)
+                why = "; ".join(f"{', '.join(ms)}: {reason}" for reason, ms in reasons.items())
+                raise ClarifyError(f"--set {key}: no method of the grid reads it ({why}), so its {len(values)} "
+                                   "values would be the same run")
+            for method in ignoring:
+                if method not in found.setdefault(key, []):
+                    found[key].append(method)
+    return list(found.items())
 
 
 def _with_paths(cells: list[Cell]) -> list[Cell]:
@@ -479,6 +526,7 @@ def build_grid(
             from clarify.methods import get_method
 
             get_method(method)
+    unread = unread_axes(blocks)
     check_size(blocks)
     cells = expand(blocks)
     for cell in cells:
@@ -486,6 +534,8 @@ def build_grid(
     queryless = sorted({c.method for c in cells if not _asks_queries(c.method)})
     if queryless and any(len(b.skip_rates) > 1 or len(b.feedback) > 1 for b in blocks):
         notes.append(f"{', '.join(queryless)} asks no queries: one cell per seed, at the first skip rate and budget")
+    for key, ignoring in unread:
+        notes.append(f"{key} changes nothing for {', '.join(ignoring)}: one cell per seed there, at its first value")
     return Grid(blocks, preset, cells, notes)
 
 
@@ -494,9 +544,10 @@ def grid_size(blocks: Iterable[Block]) -> int:
     expanding them."""
     total = 0
     for block in blocks:
-        combos = math.prod(len(values) for values in block.sets.values())
-        per_task = sum(len(block.skip_rates) * len(block.feedback) if _asks_queries(m) else 1 for m in block.methods)
-        total += len(block.tasks) * per_task * len(block.profiles) * combos * len(block.seeds)
+        per_task = sum((len(block.skip_rates) * len(block.feedback) if _asks_queries(m) else 1)
+                       * math.prod(len(values) for values in _sets_read_by(m, block.sets).values())
+                       for m in block.methods)
+        total += len(block.tasks) * per_task * len(block.profiles) * len(block.seeds)
     return total
 
 
@@ -516,6 +567,13 @@ def check_cell(cell: Cell) -> RunConfig:
     """Build and check one cell's config without touching a file (a one-line ClarifyError naming the cell)."""
     try:
         config = cell.config()
+        for key, value in cell.overrides:
+            reached: Any = config
+            for name in key.split("."):
+                reached = getattr(reached, name)
+            if reached != value:
+                raise ClarifyError(f"--set {key}={_value_tag(value)} does not reach the run config (another setting "
+                                   f"makes it {_value_tag(reached)})")
         check_composition(config)
         check_source(cell.data)
     except ClarifyError as error:
@@ -538,6 +596,9 @@ def check_composition(config: RunConfig) -> None:
     if config.selection.selector:
         if not _asks_queries(config.method):
             raise ClarifyError(f"method {method.name!r} asks no queries; selection.selector does not apply")
+        if not METHOD_SETTINGS[method.name].reads_setting("selection.selector"):
+            raise ClarifyError(f"method {method.name!r} does not pick pairs with a selector; selection.selector "
+                               "does not apply")
         selector = make_selector(config.selection.selector, config.selection)
         if selector.needs_embedding and not method.uses_encoder:
             raise ClarifyError(f"selector {selector.name!r} reads embeddings, but method {method.name!r} trains "
