@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -428,6 +429,99 @@ def test_sweep_survives_a_kill_and_resumes(tmp_path):
     table = (out / "report" / "table1.md").read_text()
     assert "| 0.5 | mr |" in table and "| 0.5 | oprl |" in table and "missing" not in table
     assert (out / "report" / "figures" / "learning_curves_eps0.5.png").is_file()
+
+
+def _children(pid: int) -> dict[int, str]:
+    """The processes whose parent is ``pid`` (Linux /proc), with their command lines."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    found[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except (OSError, ValueError, IndexError):
+                pass  # ended while we looked
+    return found
+
+
+def _running(pids: Iterable[int]) -> list[int]:
+    """Those of ``pids`` that still run (a zombie has ended: it waits only for a parent to reap it)."""
+    alive = []
+    for pid in pids:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+                alive.append(pid)
+        except OSError:
+            pass
+    return alive
+
+
+def _start_small_sweep(tmp_path: Path, until: Callable[[Path, dict[int, str]], bool]):
+    """One long smoke cell on one worker, its output in files (a pipe would be held open by orphans); returns
+    the sweep process and its children once ``until(out, children)`` holds."""
+    out = tmp_path / "sweep"
+    command = [sys.executable, "-m", "clarify.cli", "sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0",
+               "--skip-rates", "0.5", "--profile", "smoke", "--episodes", "4", "--set", "iql.num_updates=1000000",
+               "--workers", "1", "--out", str(out)]
+    with open(tmp_path / "stdout", "w") as stdout, open(tmp_path / "stderr", "w") as stderr:
+        sweep = subprocess.Popen(command, env=child_env(), stdout=stdout, stderr=stderr, start_new_session=True)
+    deadline = time.time() + 300
+    children: dict[int, str] = {}
+    while time.time() < deadline and sweep.poll() is None:
+        children = _children(sweep.pid)
+        if until(out, children):
+            return sweep, children
+        time.sleep(0.02)
+    sweep.kill()
+    raise AssertionError(f"the sweep ended or stalled before it could be stopped: {(tmp_path / 'stderr').read_text()}")
+
+
+def _gone_within(pids: Iterable[int], seconds: float) -> list[int]:
+    deadline = time.time() + seconds
+    while (alive := _running(pids)) and time.time() < deadline:
+        time.sleep(0.1)
+    return alive
+
+
+def _has_worker(out: Path, children: dict[int, str]) -> bool:
+    return any("spawn_main" in command for command in children.values())
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.timeout(400)
+def test_a_sweep_killed_in_its_first_seconds_leaves_no_process(tmp_path):
+    """Issue 20 item 9: SIGKILL the sweep as soon as its worker exists (still importing, before any cell):
+    the worker and the pool's resource tracker end with it instead of running on under init."""
+    sweep, children = _start_small_sweep(tmp_path, _has_worker)
+    try:
+        sweep.kill()
+        sweep.wait()
+        assert _gone_within(children, 15) == [], children
+    finally:
+        for pid in _running(children):
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize("when", ["worker starting", "cell running"])
+def test_ctrl_c_stops_the_sweep_and_its_workers_in_one_line(tmp_path, when):
+    """SIGINT to the sweep's process group (what Ctrl-C on a terminal sends): exit 130 with one line and no
+    traceback or leaked-semaphore warning from the workers or the resource tracker, and no process left."""
+    def cell_running(out: Path, children: dict[int, str]) -> bool:
+        return any(out.glob("dial-turn/mr/*/seed0/metrics.jsonl"))
+
+    sweep, children = _start_small_sweep(tmp_path, _has_worker if when == "worker starting" else cell_running)
+    try:
+        os.killpg(sweep.pid, signal.SIGINT)
+        assert sweep.wait(timeout=60) == 130
+        assert (tmp_path / "stderr").read_text() == "clarify: interrupted; re-run the same command to resume\n"
+        assert _gone_within(children, 15) == [], children
+    finally:
+        for pid in _running(children):
+            os.kill(pid, signal.SIGKILL)
+        if sweep.poll() is None:
+            sweep.kill()
 
 
 @pytest.mark.slow

@@ -35,6 +35,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import sys
 import time
 import traceback
@@ -759,21 +760,45 @@ def _now() -> str:
 # --------------------------------------------------------------------------------------------------
 
 
-def _die_with_parent() -> None:
-    """Linux: the kernel kills this worker when the sweep process dies (even by SIGKILL), so no
-    orphan keeps a cell's lock after the sweep is gone."""
-    with contextlib.suppress(Exception):
-        import ctypes
-        import signal
+def _die_with_parent(parent: int) -> None:
+    """End this worker when the sweep process ``parent`` dies, even by SIGKILL, so that no orphan (hundreds of
+    MB, a cell's lock, the pool's resource tracker, which waits for every worker) outlives the sweep: on
+    Linux the kernel sends SIGKILL (PR_SET_PDEATHSIG), elsewhere a thread polls the parent's pid."""
+    armed = False
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
 
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+            PR_SET_PDEATHSIG = 1
+            armed = ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL) == 0
+    if os.getppid() != parent:  # it died before the line above (a worker starts in seconds): no one will tell us
+        os._exit(1)
+    if not armed:
+        import threading
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="clarify-parent-watch", daemon=True).start()
 
 
-def init_local_worker(threads: int) -> None:
+def init_local_worker(threads: int, parent: int | None = None) -> None:
+    """A local pool worker: it dies with the sweep, leaves Ctrl-C to it (the sweep stops its workers itself:
+    a terminal sends SIGINT to the whole process group), and runs ``threads`` torch threads."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent is not None:
+        _die_with_parent(parent)
+    import threading
+
+    from tqdm import tqdm
+
+    # tqdm's default lock holds a multiprocessing RLock, a semaphore registered with the pool's resource tracker
+    # that a worker killed on Ctrl-C cannot unregister (the tracker then warns of a leak); bars here are off.
+    tqdm.set_lock(threading.RLock())
     import torch
 
-    _die_with_parent()
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(max(1, threads))
 
@@ -902,7 +927,7 @@ class LocalBackend:
 
     def _new_pool(self):
         return self._cf.ProcessPoolExecutor(self.workers, mp_context=self._context, initializer=init_local_worker,
-                                            initargs=(self.threads,))
+                                            initargs=(self.threads, os.getpid()))
 
     def submit_data(self, data: dict, path: str):
         return self._pool.submit(ensure_dataset, data, path)
@@ -928,11 +953,18 @@ class LocalBackend:
         return False
 
     def shutdown(self, interrupted: bool = False) -> None:
+        """Stop the pool; ``interrupted``: kill its workers first and reap them, so that none is left behind and
+        the pool's queues are closed before the interpreter exits (else its resource tracker reports leaked
+        semaphores)."""
         if interrupted:
-            for process in list(getattr(self._pool, "_processes", {}).values()):
+            processes = list((getattr(self._pool, "_processes", None) or {}).values())
+            for process in processes:
                 with contextlib.suppress(Exception):
                     process.kill()
-        self._pool.shutdown(wait=not interrupted, cancel_futures=True)
+            for process in processes:
+                with contextlib.suppress(Exception):
+                    process.join(timeout=10)
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 class RayBackend:
@@ -1213,29 +1245,43 @@ def run_sweep(
             engine = RayBackend(ray_address, workers, cpus_per_cell, ray_temp_dir, gpus_per_cell)
         else:
             engine = LocalBackend(workers)
-        where = f"Ray at {engine.address}" if backend == "ray" else f"{engine.workers} local worker process(es)"
-        state = f" [extended by {added} cell(s)]" if added else " [resumed]" if resumed else ""
-        print(f"sweep {root}: {len(grid.cells)} cells ({len(skipped)} finished before, {len(todo)} to run"
-              f"{f', {retry} of them failed before' if retry else ''}) on {where}, "
-              f"{engine.threads} torch thread(s) each{state}", file=stream, flush=True)
-        board = Progress(len(grid.cells), len(skipped), engine.workers, progress, stream)
-        board.failed = len(failed)
         finished: list[str] = []
         interrupted = False
+        board: Progress | None = None
+        sigint: Any = None
         try:
+            where = f"Ray at {engine.address}" if backend == "ray" else f"{engine.workers} local worker process(es)"
+            state = f" [extended by {added} cell(s)]" if added else " [resumed]" if resumed else ""
+            print(f"sweep {root}: {len(grid.cells)} cells ({len(skipped)} finished before, {len(todo)} to run"
+                  f"{f', {retry} of them failed before' if retry else ''}) on {where}, "
+                  f"{engine.threads} torch thread(s) each{state}", file=stream, flush=True)
+            board = Progress(len(grid.cells), len(skipped), engine.workers, progress, stream)
+            board.failed = len(failed)
             _schedule(root, todo, engine, board, finished, failed)
         except KeyboardInterrupt:
             interrupted = True
+            sigint = _ignore_interrupts()  # a second Ctrl-C must not cut the shutdown short
             raise
         finally:
-            board.close()
+            if board is not None:
+                board.close()
             engine.shutdown(interrupted)
+            if sigint is not None:
+                signal.signal(signal.SIGINT, sigint)
     result = SweepResult(root, finished, failed, skipped, time.time() - start)
     print(f"sweep finished in {_duration(result.wall_time_s)}: {len(finished)} run, {len(skipped)} already finished, "
           f"{len(failed)} failed", file=stream, flush=True)
     for path, error in failed.items():
         print(f"  failed {path}: {error}", file=stream)
     return result
+
+
+def _ignore_interrupts() -> Any:
+    """Ignore SIGINT; returns the handler to restore (None off the main thread, where nothing changes)."""
+    try:
+        return signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:
+        return None
 
 
 def _schedule(root: Path, todo: list[Cell], engine, board: Progress, finished: list[str], failed: dict) -> None:
