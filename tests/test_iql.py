@@ -1,5 +1,6 @@
-"""IQL: the loss functions, the stacked and fast updates against the plain CORL one, the fast
-learner's initialisation and precision, the training loop and its exact resume."""
+"""IQL: the loss functions, the fast update against its specification (the plain CORL one), the
+fast learner's initialisation, precision and checkpoint layout, the training loop and its exact
+resume."""
 
 from __future__ import annotations
 
@@ -15,13 +16,13 @@ import clarify.policy.iql
 from clarify.errors import ClarifyError
 from clarify.policy.iql import (
     LOSS_NAMES,
+    NEXT_VALUE,
+    VALUE,
     FastIQL,
     IQLConfig,
     IQLPolicy,
     ReferenceIQL,
-    StackedIQL,
     TransitionSampler,
-    _FusedAdam,
     advantage_weights,
     awr_actor_loss,
     deterministic_bc_loss,
@@ -83,7 +84,7 @@ def test_state_normalizer_adds_eps_to_std():
     assert std.tolist() == pytest.approx([1.001, 0.001])
 
 
-# ---- the stacked and fast updates against the plain one ------------------------------------------
+# ---- the fast update against its specification, the plain one -----------------------------------
 
 
 def _batch(batch_size: int = 64, seed: int = 0) -> torch.Tensor:
@@ -96,11 +97,28 @@ def _batch(batch_size: int = 64, seed: int = 0) -> torch.Tensor:
     return pack_transitions(obs, actions, rewards, next_obs, terminals)
 
 
-def _pair(config: IQLConfig, implementation: str = "fast", seed: int = 1) -> tuple[ReferenceIQL, StackedIQL]:
+def _pair(config: IQLConfig, seed: int = 1) -> tuple[ReferenceIQL, FastIQL]:
     reference = ReferenceIQL(OBS_DIM, ACT_DIM, config, seed=seed)
-    learner = make_learner(OBS_DIM, ACT_DIM, config, implementation=implementation)
+    learner = make_learner(OBS_DIM, ACT_DIM, config)
     learner.load_reference(reference)
     return reference, learner
+
+
+def _autograd_gradients(learner: FastIQL, batch: torch.Tensor, losses=iql_losses) -> tuple[torch.Tensor, dict]:
+    """``losses`` and their autograd gradients on the fast learner's own stacked networks (its
+    ``StackedMLP`` forward by autograd instead of ``ManualPass``), named as ``learner.grads``."""
+    x, x_next, rewards, not_done = unpack_transitions(batch, OBS_DIM, ACT_DIM)
+    leaves = {name: value.detach().clone().requires_grad_() for name, value in learner.params.items()}
+    layers = {f"layers.{i}": leaves[name] for i, name in enumerate(learner.grads) if name != "log_std"}
+    net = lambda inputs, **kw: torch.func.functional_call(learner.net, layers, (inputs,), kw)  # noqa: E731
+    outputs = torch.cat([net(x[:, :-1]), net(x_next[:, :-1], stacks=[VALUE])]).transpose(1, 2)
+    assert outputs.shape[0] == NEXT_VALUE + 1
+    kw = {k: getattr(learner.config, k) for k in ("expectile", "beta", "discount", "exp_adv_max")}
+    values = torch.stack(losses(outputs, leaves.get("log_std"), rewards, not_done, x[:, OBS_DIM:-1], **kw))
+    values.sum().backward()
+    grads = {name: leaf.grad for name, leaf in leaves.items()}
+    grads["w0"][4:6, :, OBS_DIM : OBS_DIM + ACT_DIM] = 0.0  # V and the actor do not see the action
+    return values.detach(), grads
 
 
 def _reference_gradients(reference: ReferenceIQL, batch: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -124,7 +142,7 @@ def _reference_gradients(reference: ReferenceIQL, batch: torch.Tensor) -> tuple[
 
 
 _NETS = {2: lambda r: r.qf.q1, 3: lambda r: r.qf.q2, 4: lambda r: r.vf.v, 5: lambda r: r.actor.net}
-"""The stacked learners' trained slots and the reference network each one holds."""
+"""The fast learner's trained slots and the reference network each one holds."""
 
 
 def _named(reference: ReferenceIQL, grad: bool = False) -> dict[str, torch.Tensor]:
@@ -140,8 +158,8 @@ def _named(reference: ReferenceIQL, grad: bool = False) -> dict[str, torch.Tenso
     return out
 
 
-def _stacked_named(learner: StackedIQL, source: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A stacked learner's parameters or gradients (``source`` = .params or .grads) under the same
+def _stacked_named(learner: FastIQL, source: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The fast learner's parameters or gradients (``source`` = .params or .grads) under the same
     names: each layer is [weight | bias column]; heads [slot, A, H + 1] use row 0 for Q and V."""
     out, L = {}, learner.config.n_hidden
     for slot in _NETS:
@@ -185,10 +203,9 @@ _CONFIGS = [
 _IDS = ["gaussian", "deterministic", "one-hidden", "three-hidden"]
 
 
-@pytest.mark.parametrize("implementation", ["fast", "stacked"])
 @pytest.mark.parametrize("config", _CONFIGS, ids=_IDS)
-def test_gradients_equal_autograd_of_the_reference(config, implementation):
-    reference, learner = _pair(config, implementation)
+def test_gradients_equal_autograd_of_the_reference(config):
+    reference, learner = _pair(config)
     batch = _batch()
     ref_losses, ref_grads = _reference_gradients(reference, batch)
     losses = learner.compute_gradients(batch)
@@ -203,43 +220,78 @@ def test_gradients_equal_autograd_of_the_reference(config, implementation):
     assert not learner.grads["heads"][2:5, 1:].any()
 
 
+_UPDATES = 10
+_ATOL, _RTOL = 1e-6, 1e-5
+
+
+def _with_targets(named: dict[str, torch.Tensor], reference: ReferenceIQL) -> dict[str, torch.Tensor]:
+    """The reference's named parameters plus its target critics' (slots 0, 1, as in FastIQL)."""
+    targets = {0: reference.q_target.q1, 1: reference.q_target.q2}
+    for slot, net in targets.items():
+        for i, linear in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
+            named[f"{slot}.w{i}"], named[f"{slot}.b{i}"] = linear.weight.detach().clone(), linear.bias.detach().clone()
+    return named
+
+
+def _fast_named(learner: FastIQL) -> dict[str, torch.Tensor]:
+    """``_stacked_named`` of the parameters, plus the target critics (slots 0, 1)."""
+    named = _stacked_named(learner, learner.params)
+    for slot in (0, 1):
+        layers = [learner.params[f"w{i}"][slot] for i in range(learner.config.n_hidden)]
+        for i, layer in enumerate([*layers, learner.params["heads"][slot, :1]]):
+            named[f"{slot}.w{i}"], named[f"{slot}.b{i}"] = layer[:, :-1].clone(), layer[:, -1].clone()
+    return named
+
+
 @pytest.mark.parametrize(
     "config",
     [
-        IQLConfig(hidden_dim=32, num_updates=10, **_EXACT),
-        IQLConfig(hidden_dim=32, num_updates=10, value_lr=1e-3, **_EXACT),
+        IQLConfig(hidden_dim=32, num_updates=_UPDATES, **_EXACT),
+        IQLConfig(hidden_dim=32, num_updates=_UPDATES, value_lr=1e-3, **_EXACT),
+        IQLConfig(
+            hidden_dim=32, num_updates=_UPDATES, critic_lr=2e-3, value_lr=2e-3, actor_lr=2e-3,
+            target_update_rate=0.2, actor="deterministic", **_EXACT,
+        ),
     ],
-    ids=["shared-critic-value-group", "own-value-group"],
+    ids=["shared-critic-value-group", "own-value-group", "fast-moving"],
 )
-def test_stacked_and_fast_steps_equal_reference_steps(config):
-    reference, fast = _pair(config, "fast")
-    stacked = make_learner(OBS_DIM, ACT_DIM, config, implementation="stacked")
-    stacked.load_reference(reference)
-    for step in range(5):
+def test_fast_updates_equal_the_reference_updates(config):
+    """From the same initial weights, on the same batches, ``_UPDATES`` fast updates (what
+    ``train_iql`` runs) leave every parameter, the target critics included, where the reference's
+    (CORL's eager autograd, three optimisers) leave it; the losses and the actor's cosine learning
+    rate agree at every step.
+
+    Tolerance (fp32): the two compute the same maths in different orders (one stacked matmul with
+    the bias as a column against nn.Linear's addmm; the hand-written backward against autograd's),
+    so their gradients differ by rounding, ~1e-6 relative. Adam normalises each step to at most
+    about lr and a relative error in a gradient changes its step by as much, so after N updates
+    the parameters differ by about an ulp (measured: at most 1.2e-7 after 10 updates), inside
+    atol 1e-6 / rtol 1e-5 with an 8-fold margin. A different update does not fit: every parameter
+    tensor must also have moved from its initial value by more than 20 times atol (the least
+    moved, a target critic's bias at Polyak rate 0.005, moves 7.8e-5), so a missing or
+    misordered step, a wrong learning rate or Polyak rate, or a group stepped twice is seen.
+    """
+    reference, fast = _pair(config)
+    initial = _with_targets(_named(reference), reference)
+    assert set(_fast_named(fast)) == set(initial)
+    for name, value in _fast_named(fast).items():
+        torch.testing.assert_close(value, initial[name], rtol=0, atol=0, msg=f"initial {name}")
+    for step in range(_UPDATES):
         batch = _batch(seed=step)
         ref_losses = reference.update(batch)
-        torch.testing.assert_close(stacked.update(batch), ref_losses, rtol=1e-4, atol=1e-6)
-        torch.testing.assert_close(fast.update(batch), ref_losses, rtol=1e-4, atol=1e-6)
-    ref_params = _named(reference)
-    for learner in (stacked, fast):
-        params = _stacked_named(learner, learner.params)
-        for name, expected in ref_params.items():
-            torch.testing.assert_close(params[name], expected, rtol=1e-4, atol=1e-5, msg=f"parameter {name}")
-        # Polyak targets moved the same way, and the actor's learning rate followed the cosine schedule.
-        ref_target = [m for m in reference.q_target.q1 if isinstance(m, torch.nn.Linear)][0]
-        torch.testing.assert_close(learner.params["w0"][0, :, :-1], ref_target.weight, rtol=1e-4, atol=1e-5)
-        torch.testing.assert_close(learner.params["w0"][0, :, -1], ref_target.bias, rtol=1e-4, atol=1e-5)
-        actor_lr = reference.actor_optimizer.param_groups[0]["lr"]
-        assert learner.optimizer.param_groups[-1]["lr"] == pytest.approx(actor_lr)
-        assert learner.optimizer.param_groups[0]["lr"] == pytest.approx(config.critic_lr)
-    # The hand-written path and autograd on the same stacked networks agree far more tightly.
-    for name, value in fast.params.items():
-        torch.testing.assert_close(value, stacked.params[name], rtol=1e-5, atol=1e-7, msg=name)
+        torch.testing.assert_close(fast.update(batch), ref_losses, rtol=_RTOL, atol=1e-6, msg=f"losses at {step}")
+        assert fast.optimizer.param_groups[-1]["lr"] == pytest.approx(reference.actor_optimizer.param_groups[0]["lr"])
+    expected, params = _with_targets(_named(reference), reference), _fast_named(fast)
+    for name, value in params.items():
+        torch.testing.assert_close(value, expected[name], rtol=_RTOL, atol=_ATOL, msg=f"parameter {name}")
+        moved = (expected[name] - initial[name]).abs().max()
+        assert moved > 20 * _ATOL, f"{name} hardly moved: the test is blind to it"
+    assert fast.optimizer.param_groups[0]["lr"] == config.critic_lr
 
 
 def test_a_new_loss_is_a_forward_only_edit(monkeypatch):
     """Replace ``iql_losses`` by a variant (Huber TD errors, a penalty on V): the fast learner's
-    gradients follow, equal to autograd's on the stacked learner. No gradient is written by hand."""
+    gradients follow, equal to autograd's through its own networks. No gradient is written by hand."""
     original = clarify.policy.iql.iql_losses
 
     def variant(outputs, log_std, rewards, not_done, actions, **kw):
@@ -252,34 +304,47 @@ def test_a_new_loss_is_a_forward_only_edit(monkeypatch):
     plain = make_learner(OBS_DIM, ACT_DIM, config)
     plain.compute_gradients(batch)
     monkeypatch.setattr(clarify.policy.iql, "iql_losses", variant)
-    fast = make_learner(OBS_DIM, ACT_DIM, config)
-    stacked = make_learner(OBS_DIM, ACT_DIM, config, implementation="stacked")  # the same initial weights
-    torch.testing.assert_close(fast.compute_gradients(batch), stacked.compute_gradients(batch))
+    fast = make_learner(OBS_DIM, ACT_DIM, config)  # the same initial weights
+    losses, grads = _autograd_gradients(fast, batch, variant)
+    torch.testing.assert_close(fast.compute_gradients(batch), losses)
     for name in fast.grads:
-        torch.testing.assert_close(fast.grads[name], stacked.grads[name], rtol=1e-5, atol=1e-7, msg=name)
+        torch.testing.assert_close(fast.grads[name], grads[name], rtol=1e-5, atol=1e-7, msg=name)
     assert not torch.allclose(fast.grads["w0"][2:5], plain.grads["w0"][2:5])  # the critics' and V's changed
     torch.testing.assert_close(fast.grads["w0"][5], plain.grads["w0"][5])  # the actor's did not
 
 
-@pytest.mark.parametrize("direct", [True, False], ids=["private-kernel", "functional-adam"])
-def test_fast_adam_equals_torch_optim_adam(direct):
-    """The fast learner's Adam takes torch.optim.Adam's steps, whether it calls the fused kernel
-    directly (the torch versions of DIRECT_FUSED_ADAM_TORCH) or through torch.optim.adam.adam."""
-    g = torch.Generator().manual_seed(0)
-    params = [torch.randn(3, 5, generator=g), torch.randn(4, generator=g)]
-    plain = [p.clone().requires_grad_() for p in params]
-    grads = [torch.zeros_like(p) for p in params]
-    fast = _FusedAdam([{"params": params, "grads": grads, "lr": 1e-2}], torch.device("cpu"), direct=direct)
-    torch_adam = torch.optim.Adam(plain, lr=1e-2)
-    for step in range(6):
-        for grad, p in zip(grads, plain):
-            grad.copy_(torch.randn(grad.shape, generator=g))
-            p.grad = grad.clone()
-        fast.param_groups[0]["lr"] = torch_adam.param_groups[0]["lr"] = 1e-2 / (step + 1)
-        fast.step()
-        torch_adam.step()
-        for a, b in zip(params, plain):
-            torch.testing.assert_close(a, b.detach(), rtol=1e-6, atol=1e-7)
+def test_learner_state_keeps_the_layout_of_the_checkpoints_already_written(tmp_path):
+    """``FastIQL.state_dict`` is the ``learner`` entry of every ``clarify.iql.v1`` checkpoint
+    (``checkpoints/policy_state.pt``): Adam's state is one step count and, per parameter group,
+    its lr and the moments of its parameters, as runs wrote it before Adam was torch.optim.Adam.
+    A state in that layout loads and continues exactly."""
+    config = IQLConfig(hidden_dim=8, n_hidden=2, value_lr=1e-3, **_EXACT)  # three groups
+    learner = make_learner(OBS_DIM, ACT_DIM, config)
+    for step in range(3):
+        learner.update(_batch(seed=step))
+    state = learner.state_dict()
+    H, A, D = 8, ACT_DIM, OBS_DIM
+    shapes = {"w0": (6, H, D + A + 1), "w1": (6, H, H + 1), "heads": (6, A, H + 1), "log_std": (A,)}
+    assert set(state) == {"params", "optimizer", "num_updates"} and state["num_updates"] == 3
+    assert {k: tuple(v.shape) for k, v in state["params"].items()} == shapes
+    assert set(state["optimizer"]) == {"step", "groups"} and state["optimizer"]["step"] == 3
+    critic, value, actor = state["optimizer"]["groups"]
+    layer_rows = [(k, shapes[k][1:]) for k in ("w0", "w1", "heads")]
+    for group, rows, lr in ((critic, 2, 3e-4), (value, None, 1e-3), (actor, None, None)):
+        assert set(group) == {"lr", "exp_avgs", "exp_avg_sqs"}
+        expected = [((rows,) if rows else ()) + shape for _, shape in layer_rows]
+        expected += [(A,)] if group is actor else []
+        for key in ("exp_avgs", "exp_avg_sqs"):
+            assert [tuple(t.shape) for t in group[key]] == expected, key
+        assert lr is None or group["lr"] == lr
+    assert actor["lr"] < 3e-4  # the cosine schedule has moved it
+    restored = make_learner(OBS_DIM, ACT_DIM, config, seed=9)
+    torch.save(state, tmp_path / "learner.pt")
+    restored.load_state_dict(torch.load(tmp_path / "learner.pt", weights_only=True))
+    _assert_same(restored.state_dict(), state)
+    batch = _batch(seed=3)
+    assert torch.equal(restored.update(batch), learner.update(batch))
+    _assert_same(restored.state_dict(), learner.state_dict())
 
 
 def test_forced_bf16_gradients_point_the_same_way():
@@ -369,13 +434,13 @@ def test_auto_precision_is_bf16_only_on_a_native_cpu_and_float32_is_exact(monkey
         monkeypatch.setattr(clarify.nets.precision, "cpu_bf16_support", lambda support=support: support)
         auto = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, matmul_precision="auto", compile="never"))
         exact = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, **_EXACT))
-        stacked = make_learner(OBS_DIM, ACT_DIM, IQLConfig(hidden_dim=32, **_EXACT), implementation="stacked")
         assert auto.matmul_dtype == (torch.float32 if support is None else torch.bfloat16)
         assert exact.matmul_dtype == torch.float32
-        for learner in (auto, exact, stacked):
+        for learner in (auto, exact):
             learner.compute_gradients(batch)
+        _, autograd = _autograd_gradients(exact, batch)
         for name in exact.grads:
-            torch.testing.assert_close(exact.grads[name], stacked.grads[name], rtol=1e-5, atol=1e-7)
+            torch.testing.assert_close(exact.grads[name], autograd[name], rtol=1e-5, atol=1e-7)
         differs = any(not torch.equal(auto.grads[n], exact.grads[n]) for n in exact.grads)
         assert differs == (support is not None), support
 
@@ -473,7 +538,7 @@ def test_a_live_policy_saves_only_the_actor():
     assert sum(t.untyped_storage().nbytes() for t in state.values()) == 4 * actor_size
 
 
-@pytest.mark.parametrize("implementation", ["fast", "stacked", "reference"])
+@pytest.mark.parametrize("implementation", ["fast", "reference"])
 def test_implementations_run_through_train_iql(implementation):
     config = IQLConfig(hidden_dim=16, batch_size=32, num_updates=20, log_every=10)
     result = train_iql(**_toy_dataset(300), config=config, progress=False, implementation=implementation)
@@ -534,7 +599,7 @@ def _resume_run(implementation, **kwargs):
     return result, states, evals
 
 
-@pytest.mark.parametrize("implementation", ["fast", "stacked", "reference"])
+@pytest.mark.parametrize("implementation", ["fast", "reference"])
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, implementation):
     full, states, evals = _resume_run(implementation)
     assert [s["step"] for s in states] == [10, 20, 30, 40] and evals == [10, 20, 30, 40]
@@ -559,6 +624,8 @@ def test_resuming_a_finished_run_trains_nothing_and_other_runs_are_refused():
     with pytest.raises(ClarifyError, match="iql.beta"):
         _resume_run("fast", resume=states[0], config=other_config)
     with pytest.raises(ClarifyError, match="implementation"):
-        _resume_run("stacked", resume=states[0])
+        _resume_run("reference", resume=states[0])
+    with pytest.raises(ClarifyError, match="unknown IQL implementation 'stacked'; use 'fast' or 'reference'"):
+        _resume_run("stacked")
     with pytest.raises(ClarifyError, match="not an IQL checkpoint"):
         _resume_run("fast", resume={"step": 10})

@@ -4,7 +4,7 @@ Layer i of all S stacks is one parameter ``layers[i]`` of shape [S, out_i, in_i 
 weights with each bias as the last column. A StackedMLP is differentiated one of two ways:
 
 * by autograd: ``StackedMLP.forward`` (batch-major, one ``baddbmm`` per layer). The reward
-  ensemble (``clarify.reward.ensemble.EnsembleMLP``) and ``clarify.policy.iql.StackedIQL`` train so.
+  ensemble (``clarify.reward.ensemble.EnsembleMLP``) trains so.
 * by hand: ``ManualPass``, a forward and a hand-written backward with no autograd, for hot loops
   that run many small steps (``clarify.policy.iql.FastIQL``). A ReLU MLP's gradients are a few
   matmuls; tests/test_stacked.py checks them with ``torch.autograd.gradcheck`` in float64.

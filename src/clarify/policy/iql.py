@@ -9,37 +9,36 @@ IQL learns three things from a fixed dataset of transitions (s, a, r, s', done):
 
 ``train_iql`` is the entry point (and resumes from the states it hands to ``on_checkpoint``).
 The losses are written once, forward only: the pure functions below, composed by ``iql_losses``.
-Three implementations run the same update:
+Two implementations run the same update:
 
 ``ReferenceIQL``
-    A port of CORL's ``algorithms/offline/iql.py``: one ``nn.Module`` per network, three Adam
-    optimisers, autograd in eager mode. It is the specification the other two are tested against.
-
-``StackedIQL``
-    The six networks (target Q1, Q2, Q1, Q2, V, actor) stacked in one ``clarify.nets.StackedMLP``,
-    ``iql_losses`` differentiated by autograd, ``torch.optim.Adam``. This is where a new IQL-family
-    loss is developed: it is an edit of ``iql_losses`` and nothing else, and ``FastIQL`` follows.
+    The specification: a port of CORL's ``algorithms/offline/iql.py``, read top to bottom. One
+    ``nn.Module`` per network, three ``torch.optim.Adam`` optimisers, CORL's three sequential
+    steps (value, critics and Polyak targets, actor) by autograd in eager mode.
 
 ``FastIQL``
-    What ``train_iql`` uses: StackedIQL's step with far fewer and larger operations.
+    What ``train_iql`` runs. tests/test_iql.py holds it to ReferenceIQL: from the same initial
+    weights on the same batches, the same losses, gradients and parameters after several updates.
 
     1. One forward pass gives all three losses. This is exactly CORL's order, not an
        approximation: its V step reads the target critic, its Q step reads V(s') computed *before*
        the V step, and its actor reads the advantage from that same pre-update V, so no loss sees
        a network updated earlier in the same step.
-    2. Each hidden layer of all six networks is one [6, H, in + 1] tensor and one matmul. V and the
-       actor read [s, a] too, through first-layer weights on the action columns that are zero and
-       stay zero (their gradient is masked), so they compute exactly V(s) and pi(s); a seventh
-       matmul slot evaluates V on s'.
+    2. The six networks (target Q1, Q2, Q1, Q2, V, actor) are one ``clarify.nets.StackedMLP``:
+       each hidden layer is one [6, H, in + 1] tensor and one matmul. V and the actor read [s, a]
+       too, through first-layer weights on the action columns that are zero and stay zero (their
+       gradient is masked), so they compute exactly V(s) and pi(s); a seventh matmul slot
+       evaluates V on s'.
     3. The networks' forward and backward are ``clarify.nets.stacked.ManualPass`` (hand-written, no
        autograd; gradcheck'd in tests/test_stacked.py). The gradients of the losses w.r.t. the
        network outputs come from ``torch.func.grad_and_value`` of ``iql_losses``, compiled with
-       ``torch.compile`` for long runs (``IQLConfig.compile``): no loss gradient is derived by hand.
+       ``torch.compile`` for long runs (``IQLConfig.compile``): no loss gradient is derived by
+       hand, and a new IQL-family loss is an edit of ``iql_losses`` alone.
     4. The update runs under ``torch.inference_mode``; per-step buffers are allocated once (on CPU,
-       fresh large allocations cost page faults at every step); Adam is PyTorch's fused kernel
-       through the functional ``torch.optim.adam.adam``, called once per parameter group (CORL's
-       three optimisers; critic and value share a call when their learning rates are equal); the
-       Polyak update is one ``_foreach_lerp_``.
+       fresh large allocations cost page faults at every step); Adam is
+       ``torch.optim.Adam(fused=True)`` with CORL's three optimisers as its parameter groups
+       (critic and value share a group when their learning rates are equal); the Polyak update
+       is one ``_foreach_lerp_``.
     5. With ``IQLConfig.matmul_precision="auto"`` on a CPU with native bf16 dot products
        (AVX-512-BF16 or AMX-BF16, ``clarify.nets.precision``) the hidden-layer matmuls run in bf16
        with fp32 accumulation; master weights, output layers, losses, gradients handed to Adam and
@@ -66,8 +65,6 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from packaging.version import Version
-from torch.optim.adam import adam as functional_adam
 
 from clarify.configs import IQLConfig
 from clarify.errors import ClarifyError
@@ -81,7 +78,6 @@ __all__ = [
     "IQLPolicy",
     "IQLResult",
     "ReferenceIQL",
-    "StackedIQL",
     "TransitionSampler",
     "iql_losses",
     "make_learner",
@@ -140,7 +136,7 @@ LOSS_NAMES = ("value_loss", "q_loss", "actor_loss")
 
 SLOTS = ("q1_target", "q2_target", "q1", "q2", "value", "actor", "next_value")
 """The output slots of the stacked networks, in order: the six networks on (s, a) (V and the actor
-ignore a), then the value network again on s'. The first six are the stacks of ``StackedIQL.net``."""
+ignore a), then the value network again on s'. The first six are the stacks of ``FastIQL.net``."""
 Q1_TARGET, Q2_TARGET, Q1, Q2, VALUE, ACTOR, NEXT_VALUE = range(len(SLOTS))
 NETWORKS = 6
 """Stacked networks (the slots before ``NEXT_VALUE``)."""
@@ -166,7 +162,7 @@ def iql_losses(
     feature-major: the critics' and values' outputs in row 0, the actor's pre-tanh mean in all A
     rows. ``actions`` is [B, A]; ``log_std`` [A] is the Gaussian actor's (None: deterministic).
     Gradients flow as in CORL: none into the target critics, V(s') or the advantage weights.
-    ``StackedIQL`` differentiates this by autograd and ``FastIQL`` by ``torch.func``.
+    ``FastIQL`` differentiates this by ``torch.func``.
     """
     q1_target, q2_target, q1, q2, value = outputs[:ACTOR, 0]
     next_value = outputs[NEXT_VALUE, 0]
@@ -383,12 +379,12 @@ class ReferenceIQL:
 
 
 # ----------------------------------------------------------------------------------------------
-# The stacked implementations: autograd (where losses are developed) and the fast one.
+# The fast implementation: the same update on the six networks stacked, without autograd.
 # ----------------------------------------------------------------------------------------------
 
 
-class StackedIQL:
-    """ReferenceIQL's step on one ``StackedMLP`` of the six networks, by autograd and torch.optim.Adam.
+class FastIQL:
+    """ReferenceIQL's update on one ``StackedMLP`` of the six networks, what ``train_iql`` runs.
 
     ``self.net`` stacks the networks of ``SLOTS[:6]``; its output layer has A rows for every network
     (the critic and value heads use row 0; rows 1: are zero and get zero gradient). ``self.params``
@@ -398,6 +394,13 @@ class StackedIQL:
     actor networks read [s, a]: their first-layer action columns start at zero and their gradient
     is zeroed, so they compute V(s) and pi(s). ``update`` takes a packed batch
     (``pack_transitions``) and returns (value_loss, q_loss, actor_loss).
+
+    The forward and backward through the networks are ``ManualPass`` (no autograd); the gradients
+    of ``iql_losses`` w.r.t. the networks' outputs come from ``torch.func`` (compiled for long
+    runs); Adam is ``torch.optim.Adam(fused=True)`` over CORL's three optimisers as parameter
+    groups; all of it runs under ``torch.inference_mode``. Hidden layers run in ``matmul_dtype``
+    (``IQLConfig.matmul_precision``); heads, losses, the gradients handed to Adam and Adam itself
+    are fp32.
     """
 
     def __init__(
@@ -417,40 +420,31 @@ class StackedIQL:
         self.log_std = nn.Parameter(torch.zeros(A, device=self.device)) if config.actor == "gaussian" else None
         tensors = [*self.net.layers] + ([self.log_std] if self.log_std is not None else [])
         names = [f"w{i}" for i in range(L)] + ["heads"] + (["log_std"] if self.log_std is not None else [])
-        for tensor in tensors:
-            tensor.grad = torch.zeros_like(tensor)  # filled in place by every backward
         self.params = {name: tensor.detach() for name, tensor in zip(names, tensors)}
-        self.grads = {name: tensor.grad for name, tensor in zip(names, tensors)}
+        self.grads = {name: torch.zeros_like(tensor) for name, tensor in zip(names, tensors)}
         self._layers = names[: L + 1]
         self._init_iql_structure(generator)
         self._action_columns = self.grads["w0"][VALUE : ACTOR + 1, :, D : D + A]
         self._targets = [self.params[k][Q1_TARGET : Q2_TARGET + 1] for k in self._layers]  # Polyak: <- online critics
         self._sources = [self.params[k][Q1 : Q2 + 1] for k in self._layers]
-        self._loss_options = dict(
-            expectile=config.expectile, beta=config.beta, discount=config.discount, exp_adv_max=config.exp_adv_max
-        )
-
-        # Adam: CORL's three optimisers as parameter groups (critic and value share one group when
-        # their learning rates are equal; the actor's group is last, for the cosine schedule).
-        View = tuple[str, int | slice]  # a parameter's name, and the networks of it in the group
-        actor: list[View] = [(k, ACTOR) for k in self._layers]
-        actor += [("log_std", slice(None))] if self.log_std is not None else []
-        group_views: list[tuple[list[View], float]]
-        if config.critic_lr == config.value_lr:
-            group_views = [([(k, slice(Q1, VALUE + 1)) for k in self._layers], config.critic_lr)]
-        else:
-            group_views = [
-                ([(k, slice(Q1, Q2 + 1)) for k in self._layers], config.critic_lr),
-                ([(k, VALUE) for k in self._layers], config.value_lr),
-            ]
-        group_views.append((actor, config.actor_lr))
-        groups = [
-            {"params": [self.params[k][i] for k, i in views], "grads": [self.grads[k][i] for k, i in views], "lr": lr}
-            for views, lr in group_views
-        ]
-        self.optimizer = self._make_optimizer(groups)
+        self.optimizer = self._make_optimizer()
         self._actor_group = self.optimizer.param_groups[-1]
         self.num_updates = 0
+
+        self.matmul_dtype = resolve_matmul_dtype(config.matmul_precision, self.device)
+        slot_stacks = list(range(NETWORKS)) + [VALUE]  # the seventh slot: V on s'
+        self._pass = ManualPass(
+            self.net, [self.grads[k] for k in self._layers], slot_stacks=slot_stacks, group_sizes=(NETWORKS, 1),
+            trained=TRAINED, matmul_dtype=self.matmul_dtype,
+        )
+        loss_options = dict(
+            expectile=config.expectile, beta=config.beta, discount=config.discount, exp_adv_max=config.exp_adv_max
+        )
+        loss = functools.partial(summed_iql_losses, **loss_options)
+        argnums = (0, 1) if self.log_std is not None else 0  # d / d outputs (and d / d log std)
+        gradients = torch.func.grad_and_value(loss, argnums=argnums, has_aux=True)
+        compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
+        self._loss_gradients = _CompiledOrEager(gradients) if compile_losses else gradients
 
     @torch.no_grad()
     def _init_iql_structure(self, generator: torch.Generator | None) -> None:
@@ -467,12 +461,44 @@ class StackedIQL:
         for k in self._layers:
             p[k][Q1_TARGET : Q2_TARGET + 1] = p[k][Q1 : Q2 + 1]
 
-    def _make_optimizer(self, groups: list[dict]) -> Any:
-        for group in groups:
-            for param, grad in zip(group["params"], group["grads"]):
-                param.grad = grad
-        torch_groups = [{"params": group["params"], "lr": group["lr"]} for group in groups]
-        return torch.optim.Adam(torch_groups, fused=True if _fused_adam_available(self.device) else None)
+    def _make_optimizer(self) -> torch.optim.Adam:
+        """CORL's three Adam optimisers as parameter groups of one: critic and value share a group
+        when their learning rates are equal; the actor's group is last (the cosine schedule sets its
+        lr). A group holds views of the stacked parameters (its networks' rows), each ``.grad`` the
+        same view of ``self.grads``. Adam's state starts at zero here, outside inference mode, so
+        that ``load_state_dict`` may copy into it."""
+        View = tuple[str, int | slice]  # a parameter's name, and the networks of it in the group
+        cfg = self.config
+        actor: list[View] = [(k, ACTOR) for k in self._layers]
+        actor += [("log_std", slice(None))] if self.log_std is not None else []
+        group_views: list[tuple[list[View], float]]
+        if cfg.critic_lr == cfg.value_lr:
+            group_views = [([(k, slice(Q1, VALUE + 1)) for k in self._layers], cfg.critic_lr)]
+        else:
+            group_views = [
+                ([(k, slice(Q1, Q2 + 1)) for k in self._layers], cfg.critic_lr),
+                ([(k, VALUE) for k in self._layers], cfg.value_lr),
+            ]
+        group_views.append((actor, cfg.actor_lr))
+        groups = []
+        for views, lr in group_views:
+            params = [self.params[k][i] for k, i in views]
+            for param, (k, i) in zip(params, views):
+                param.grad = self.grads[k][i]
+            groups.append({"params": params, "lr": lr})
+        try:
+            optimizer = torch.optim.Adam([dict(g) for g in groups], fused=True)
+            step_device = self.device  # the fused kernel reads its step count on the parameters' device
+        except RuntimeError:  # no fused Adam for this device (CPU before torch 2.4): the default
+            optimizer, step_device = torch.optim.Adam(groups), torch.device("cpu")
+        for group in optimizer.param_groups:
+            for param in group["params"]:
+                optimizer.state[param] = {
+                    "step": torch.zeros((), dtype=torch.float32, device=step_device),
+                    "exp_avg": torch.zeros_like(param, memory_format=torch.preserve_format),
+                    "exp_avg_sq": torch.zeros_like(param, memory_format=torch.preserve_format),
+                }
+        return optimizer
 
     def load_reference(self, reference: ReferenceIQL) -> None:
         """Copy the weights of a ``ReferenceIQL`` (for tests and learning-equivalence checks)."""
@@ -491,92 +517,6 @@ class StackedIQL:
             if reference.actor.log_std is not None:
                 self.params["log_std"].copy_(reference.actor.log_std)
 
-    # -- the update ----------------------------------------------------------------------------
-
-    def update(self, batch: torch.Tensor) -> torch.Tensor:
-        """One IQL step on a packed batch; returns (value_loss, q_loss, actor_loss), detached."""
-        cfg = self.config
-        losses = self.compute_gradients(batch)
-        self.optimizer.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
-        self.num_updates += 1
-        if cfg.actor_lr_schedule == "cosine":  # CosineAnnealingLR's closed form with eta_min = 0
-            progress = min(self.num_updates, cfg.num_updates) / max(cfg.num_updates, 1)
-            self._actor_group["lr"] = cfg.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
-        return losses
-
-    def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:
-        """The three losses of ``iql_losses``, and their gradients written into ``self.grads``."""
-        D, A = self.obs_dim, self.act_dim
-        x, x_next, rewards, not_done = unpack_transitions(batch, D, A)
-        for grad in self.grads.values():
-            grad.zero_()
-        with torch.enable_grad():
-            outputs = torch.cat([self.net(x[:, :-1]), self.net(x_next[:, :-1], stacks=[VALUE])]).transpose(1, 2)
-            actions = x[:, D : D + A]
-            total, losses = summed_iql_losses(outputs, self.log_std, rewards, not_done, actions, **self._loss_options)
-            total.backward()
-        self._action_columns.zero_()  # V and the actor do not see the action
-        return losses.detach()
-
-    # -- the actor, for acting; checkpoints ----------------------------------------------------
-
-    def actor_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """The actor's layers as (weight [out, in], bias), fp32 views of the live parameters."""
-        p, D = self.params, self.obs_dim
-        layers = [(p["w0"][ACTOR, :, :D], p["w0"][ACTOR, :, -1])]
-        layers += [(p[f"w{i}"][ACTOR, :, :-1], p[f"w{i}"][ACTOR, :, -1]) for i in range(1, self.config.n_hidden)]
-        return layers + [(p["heads"][ACTOR, :, :-1], p["heads"][ACTOR, :, -1])]
-
-    def state_dict(self) -> dict:
-        """Parameters (targets included), optimiser state and the update count (a CPU snapshot)."""
-        state = {"params": self.params, "optimizer": self.optimizer.state_dict(), "num_updates": self.num_updates}
-        return _cpu_copy(state)
-
-    def load_state_dict(self, state: dict) -> None:
-        with torch.no_grad():
-            for name, param in self.params.items():
-                param.copy_(state["params"][name])
-        self.optimizer.load_state_dict(state["optimizer"])  # torch.optim.Adam replaces its group dicts
-        self._actor_group = self.optimizer.param_groups[-1]
-        self.num_updates = int(state["num_updates"])
-
-
-class FastIQL(StackedIQL):
-    """StackedIQL's step without autograd: ``ManualPass`` forward and backward through the stacked
-    networks, the loss gradients w.r.t. their outputs from ``torch.func`` (compiled for long runs),
-    fused Adam through the functional ``torch.optim.adam.adam``, all under ``torch.inference_mode``.
-
-    Hidden layers run in ``matmul_dtype`` (``IQLConfig.matmul_precision``); heads, losses, the
-    gradients handed to Adam and Adam itself are fp32.
-    """
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        config: IQLConfig,
-        *,
-        device: str | torch.device = "cpu",
-        generator: torch.Generator | None = None,
-    ):
-        super().__init__(obs_dim, act_dim, config, device=device, generator=generator)
-        self.matmul_dtype = resolve_matmul_dtype(config.matmul_precision, self.device)
-        slot_stacks = list(range(NETWORKS)) + [VALUE]  # the seventh slot: V on s'
-        self._pass = ManualPass(
-            self.net, [self.grads[k] for k in self._layers], slot_stacks=slot_stacks, group_sizes=(NETWORKS, 1),
-            trained=TRAINED, matmul_dtype=self.matmul_dtype,
-        )
-        loss = functools.partial(summed_iql_losses, **self._loss_options)
-        argnums = (0, 1) if self.log_std is not None else 0  # d / d outputs (and d / d log std)
-        gradients = torch.func.grad_and_value(loss, argnums=argnums, has_aux=True)
-        compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
-        self._loss_gradients = _CompiledOrEager(gradients) if compile_losses else gradients
-
-    def _make_optimizer(self, groups: list[dict]) -> Any:
-        return _FusedAdam(groups, self.device)
-
     @property
     def compile_s(self) -> float:
         """Seconds the one-off ``torch.compile`` of the loss gradients took so far (0 when not compiled)."""
@@ -585,9 +525,20 @@ class FastIQL(StackedIQL):
             return 0.0
         return compiled.first_call_s
 
+    # -- the update ----------------------------------------------------------------------------
+
     @torch.inference_mode()  # no autograd here: skipping its dispatch bookkeeping saves ~2 us per op
     def update(self, batch: torch.Tensor) -> torch.Tensor:
-        return super().update(batch)
+        """One IQL step on a packed batch; returns (value_loss, q_loss, actor_loss), detached."""
+        cfg = self.config
+        losses = self.compute_gradients(batch)
+        self.optimizer.step()
+        torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
+        self.num_updates += 1
+        if cfg.actor_lr_schedule == "cosine":  # CosineAnnealingLR's closed form with eta_min = 0
+            progress = min(self.num_updates, cfg.num_updates) / max(cfg.num_updates, 1)
+            self._actor_group["lr"] = cfg.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return losses
 
     @torch.inference_mode()
     def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:
@@ -603,6 +554,47 @@ class FastIQL(StackedIQL):
         self._pass.backward(grad_outputs[TRAINED])
         self._action_columns.zero_()  # V and the actor do not see the action
         return losses
+
+    # -- the actor, for acting; checkpoints ----------------------------------------------------
+
+    def actor_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The actor's layers as (weight [out, in], bias), fp32 views of the live parameters."""
+        p, D = self.params, self.obs_dim
+        layers = [(p["w0"][ACTOR, :, :D], p["w0"][ACTOR, :, -1])]
+        layers += [(p[f"w{i}"][ACTOR, :, :-1], p[f"w{i}"][ACTOR, :, -1]) for i in range(1, self.config.n_hidden)]
+        return layers + [(p["heads"][ACTOR, :, :-1], p["heads"][ACTOR, :, -1])]
+
+    def state_dict(self) -> dict:
+        """Parameters (targets included), Adam's state and the update count (a CPU snapshot).
+
+        Adam's state is laid out as ``clarify.iql.v1`` checkpoints always held it: one step count
+        and, per parameter group, its lr and the moments of its parameters in order."""
+        optimizer = self.optimizer
+        first = optimizer.param_groups[0]["params"][0]
+        groups = [
+            {
+                "lr": group["lr"],
+                "exp_avgs": [optimizer.state[p]["exp_avg"] for p in group["params"]],
+                "exp_avg_sqs": [optimizer.state[p]["exp_avg_sq"] for p in group["params"]],
+            }
+            for group in optimizer.param_groups
+        ]
+        adam = {"step": int(optimizer.state[first]["step"].item()), "groups": groups}
+        return _cpu_copy({"params": self.params, "optimizer": adam, "num_updates": self.num_updates})
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict) -> None:
+        for name, param in self.params.items():
+            param.copy_(state["params"][name])
+        adam, optimizer = state["optimizer"], self.optimizer
+        for group, saved in zip(optimizer.param_groups, adam["groups"], strict=True):
+            group["lr"] = float(saved["lr"])
+            moments = zip(group["params"], saved["exp_avgs"], saved["exp_avg_sqs"], strict=True)
+            for param, exp_avg, exp_avg_sq in moments:
+                optimizer.state[param]["exp_avg"].copy_(exp_avg)
+                optimizer.state[param]["exp_avg_sq"].copy_(exp_avg_sq)
+                optimizer.state[param]["step"].fill_(float(adam["step"]))
+        self.num_updates = int(state["num_updates"])
 
 
 class _CompiledOrEager:
@@ -628,96 +620,6 @@ class _CompiledOrEager:
                 if first:
                     self.first_call_s = time.perf_counter() - start
         return self.fn(*args, **kwargs)
-
-
-@functools.cache
-def _fused_adam_available(device: torch.device) -> bool:
-    """Whether PyTorch has a fused Adam kernel for ``device`` (CPU: torch >= 2.4)."""
-    probe = [torch.zeros(1, device=device) for _ in range(3)]
-    try:
-        functional_adam(
-            [probe[0]], [probe[1]], [probe[2]], [torch.zeros(1, device=device)], [], [torch.zeros((), device=device)],
-            fused=True, amsgrad=False, beta1=0.9, beta2=0.999, lr=0.0, weight_decay=0.0, eps=1e-8, maximize=False,
-        )
-        return True
-    except (RuntimeError, NotImplementedError):
-        return False
-
-
-DIRECT_FUSED_ADAM_TORCH = ("2.4", "3.0")
-"""Torch versions [from, to) on which ``_FusedAdam`` calls the private ``torch._fused_adam_`` op
-directly: its signature is unchanged from 2.4 (its first CPU version) through 2.13, and
-tests/test_iql.py holds its steps equal to ``torch.optim.Adam``'s."""
-
-
-class _FusedAdam:
-    """Adam with torch.optim.Adam's defaults (betas 0.9/0.999, eps 1e-8, no weight decay) over fixed
-    groups of tensors, one fused-kernel call per group. ``param_groups`` hold ``params``, ``grads``
-    and ``lr``.
-
-    ``torch.optim.Adam(fused=True)`` runs the same kernel, but its per-step bookkeeping (grouping,
-    one step tensor per parameter) costs more than the kernel at this size: on the paper-size
-    networks (2-core Xeon, torch 2.13) 130 us per update more than calling the kernel directly, the
-    public functional ``torch.optim.adam.adam`` 65 us more (4% / 2% of an update). So the kernel is
-    called directly on the checked torch versions (``DIRECT_FUSED_ADAM_TORCH``) where a probe call
-    succeeds, and through ``torch.optim.adam.adam`` everywhere else (``direct`` forces either).
-    """
-
-    def __init__(self, groups: list[dict], device: torch.device, direct: bool | None = None):
-        self.param_groups = groups
-        self.fused = _fused_adam_available(device)
-        self.direct = self.fused and _direct_kernel_checked(device) if direct is None else direct
-        self._step = torch.zeros((), dtype=torch.float32, device=device)  # shared by a group's tensors
-        for group in groups:
-            group["exp_avgs"] = [torch.zeros_like(t) for t in group["params"]]
-            group["exp_avg_sqs"] = [torch.zeros_like(t) for t in group["params"]]
-            # The functional path increments one step tensor per parameter itself.
-            n = len(group["params"])
-            group["steps"] = [self._step] * n if self.direct else [self._step.clone() for _ in range(n)]
-
-    def step(self) -> None:
-        if self.direct:
-            self._step += 1
-        for g in self.param_groups:
-            if self.direct:
-                torch._fused_adam_(
-                    g["params"], g["grads"], g["exp_avgs"], g["exp_avg_sqs"], [], g["steps"],
-                    lr=g["lr"], beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
-                )
-            else:
-                functional_adam(
-                    g["params"], g["grads"], g["exp_avgs"], g["exp_avg_sqs"], [], g["steps"], fused=self.fused,
-                    lr=g["lr"], beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
-                )
-
-    def state_dict(self) -> dict:
-        steps = int(self.param_groups[0]["steps"][0].item()) if self.param_groups else 0
-        moments = ("lr", "exp_avgs", "exp_avg_sqs")
-        return {"step": steps, "groups": [{key: group[key] for key in moments} for group in self.param_groups]}
-
-    def load_state_dict(self, state: dict) -> None:
-        for group, saved in zip(self.param_groups, state["groups"], strict=True):
-            group["lr"] = float(saved["lr"])
-            for key in ("exp_avgs", "exp_avg_sqs"):
-                for tensor, value in zip(group[key], saved[key], strict=True):
-                    tensor.copy_(value)
-            for step in group["steps"]:
-                step.fill_(float(state["step"]))
-
-
-def _direct_kernel_checked(device: torch.device) -> bool:
-    low, high = (Version(v) for v in DIRECT_FUSED_ADAM_TORCH)
-    if not low <= Version(torch.__version__) < high:
-        return False
-    probe = [torch.zeros(1, device=device) for _ in range(4)]
-    try:
-        torch._fused_adam_(
-            [probe[0]], [probe[1]], [probe[2]], [probe[3]], [], [torch.ones((), device=device)],
-            lr=0.0, beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False,
-        )
-        return True
-    except (AttributeError, RuntimeError, NotImplementedError, TypeError):
-        return False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -784,8 +686,8 @@ class TransitionSampler:
         return self.transitions.index_select(0, idx)
 
 
-Implementation = Literal["fast", "stacked", "reference"]
-Learner = FastIQL | StackedIQL | ReferenceIQL
+Implementation = Literal["fast", "reference"]
+Learner = FastIQL | ReferenceIQL
 
 
 def make_learner(
@@ -797,14 +699,13 @@ def make_learner(
     device: str | torch.device = "cpu",
     seed: int = 0,
 ) -> Learner:
-    """The IQL learner ``train_iql`` uses (``fast``), its autograd twin (``stacked``) or CORL's (``reference``)."""
-    if implementation in ("fast", "stacked"):
+    """The IQL learner ``train_iql`` uses (``fast``) or its specification, CORL's (``reference``)."""
+    if implementation == "fast":
         generator = torch.Generator(device=torch.device(device)).manual_seed(seed)
-        learner_class = FastIQL if implementation == "fast" else StackedIQL
-        return learner_class(obs_dim, act_dim, config, device=device, generator=generator)
+        return FastIQL(obs_dim, act_dim, config, device=device, generator=generator)
     if implementation == "reference":
         return ReferenceIQL(obs_dim, act_dim, config, device=device, seed=seed)
-    raise ClarifyError(f"unknown IQL implementation {implementation!r}; use 'fast', 'stacked' or 'reference'")
+    raise ClarifyError(f"unknown IQL implementation {implementation!r}; use 'fast' or 'reference'")
 
 
 @dataclass
