@@ -71,6 +71,7 @@ from clarify.errors import ClarifyError
 from clarify.nets.normalize import state_normalizer
 from clarify.nets.precision import resolve_matmul_dtype
 from clarify.nets.stacked import ManualPass, StackedMLP
+from clarify.policy.loop import LoopState, run_updates
 
 __all__ = [
     "FastIQL",
@@ -787,77 +788,55 @@ def train_iql(
     identity = {"format": CHECKPOINT_FORMAT, "implementation": implementation, "obs_dim": obs_dim, "act_dim": act_dim,
                 "seed": seed, "config": asdict(config)}
 
-    start = 0
-    curve: list[tuple[int, float]] = []
-    history: list[tuple[int, dict[str, float]]] = []
-    loss_sum, loss_count = torch.zeros(3, device=device), 0
-    last_losses = dict.fromkeys(LOSS_NAMES, float("nan"))
+    loop = LoopState(LOSS_NAMES)
     if resume is not None:
         _check_resumable(resume, identity, config.num_updates)
-        start = int(resume["step"])
         learner.load_state_dict(resume["learner"])
         sampler.generator.set_state(resume["sampler"])
-        curve = [(int(s), float(v)) for s, v in resume["curve"]]
-        history = [(int(s), {k: float(v) for k, v in losses.items()}) for s, losses in resume["loss_history"]]
-        last_losses = {k: float(v) for k, v in resume["last_losses"].items()}
-        loss_sum, loss_count = resume["loss_sum"].to(device, copy=True), int(resume["loss_count"])
+        loop = LoopState(
+            LOSS_NAMES,
+            step=int(resume["step"]),
+            curve=[(int(s), float(v)) for s, v in resume["curve"]],
+            loss_history=[(int(s), {k: float(v) for k, v in losses.items()}) for s, losses in resume["loss_history"]],
+            last_losses={k: float(v) for k, v in resume["last_losses"].items()},
+            loss_sum=resume["loss_sum"].to(device, copy=True),
+            loss_count=int(resume["loss_count"]),
+        )
+    start = loop.step
 
-    bar = _progress_bar(config.num_updates, start, progress)
-    train_time = eval_time = 0.0
-    tick = time.perf_counter()
-    for step in range(start + 1, config.num_updates + 1):
-        loss_sum += learner.update(sampler.sample())
-        loss_count += 1
-        is_last = step == config.num_updates
-        if step % config.log_every == 0 or is_last:
-            last_losses = dict(zip(LOSS_NAMES, (loss_sum / loss_count).tolist()))
-            history.append((step, last_losses))
-            loss_sum.zero_()
-            loss_count = 0
-            if bar is not None:
-                bar.set_postfix({k.removesuffix("_loss"): f"{v:.3g}" for k, v in last_losses.items()}, refresh=False)
-        if bar is not None:
-            bar.update(1)
-        if step % config.eval_every == 0 or is_last:
-            _synchronize(device)
-            now = time.perf_counter()
-            train_time += now - tick
-            score = None
-            if evaluate is not None:
-                score = float(evaluate(policy.act, step))
-                curve.append((step, score))
-                if on_eval is not None:
-                    on_eval(step, score, last_losses)
-            if on_checkpoint is not None:
-                on_checkpoint({
-                    **identity,
-                    "step": step,
-                    "learner": learner.state_dict(),
-                    "sampler": sampler.generator.get_state(),
-                    "curve": [[s, v] for s, v in curve],
-                    "loss_history": [[s, dict(losses)] for s, losses in history],
-                    "last_losses": dict(last_losses),
-                    "loss_sum": loss_sum.detach().to("cpu", copy=True),
-                    "loss_count": loss_count,
-                })
-            if bar is None and progress:  # not a terminal: plain log lines
-                line = f"iql update {step}/{config.num_updates}" + ("" if score is None else f" score {score:.4g}")
-                print(line + "".join(f" {k} {v:.4g}" for k, v in last_losses.items()), flush=True)
-            tick = time.perf_counter()
-            eval_time += tick - now
-    _synchronize(device)
-    train_time += time.perf_counter() - tick
-    if bar is not None:
-        bar.close()
+    def checkpoint(loop: LoopState) -> dict:
+        assert loop.loss_sum is not None
+        return {
+            **identity,
+            "step": loop.step,
+            "learner": learner.state_dict(),
+            "sampler": sampler.generator.get_state(),
+            "curve": [[s, v] for s, v in loop.curve],
+            "loss_history": [[s, dict(losses)] for s, losses in loop.loss_history],
+            "last_losses": dict(loop.last_losses),
+            "loss_sum": loop.loss_sum.detach().to("cpu", copy=True),
+            "loss_count": loop.loss_count,
+        }
+
+    def evaluate_policy(step: int) -> float:
+        assert evaluate is not None
+        return evaluate(policy.act, step)
+
+    times = run_updates(
+        lambda: learner.update(sampler.sample()), loop,
+        num_updates=config.num_updates, eval_every=config.eval_every, log_every=config.log_every, device=device,
+        evaluate=None if evaluate is None else evaluate_policy, on_eval=on_eval,
+        checkpoint=checkpoint, on_checkpoint=on_checkpoint, name="iql", progress=progress,
+    )
     trained = config.num_updates - start
     return IQLResult(
         policy=policy.snapshot("cpu"),
-        curve=curve,
-        losses=last_losses,
-        loss_history=history,
-        updates_per_s=trained / train_time if trained > 0 and train_time > 0 else float("nan"),
-        train_time_s=train_time,
-        eval_time_s=eval_time,
+        curve=loop.curve,
+        losses=loop.last_losses,
+        loss_history=loop.loss_history,
+        updates_per_s=trained / times.train_s if trained > 0 and times.train_s > 0 else float("nan"),
+        train_time_s=times.train_s,
+        eval_time_s=times.eval_s,
         compile_time_s=float(getattr(learner, "compile_s", 0.0)),
         matmul_dtype=str(getattr(learner, "matmul_dtype", torch.float32)).removeprefix("torch."),
         resumed_from=start,
@@ -907,18 +886,3 @@ def _validate(observations, actions, rewards, next_observations, terminals) -> t
         arrays["next_observations"],
         arrays["terminals"].reshape(n).astype(np.float32),
     )
-
-
-def _progress_bar(total: int, initial: int, progress: bool):
-    import sys
-
-    if not progress or not sys.stderr.isatty():
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, initial=initial, desc="iql", unit="upd", mininterval=1.0)
-
-
-def _synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)

@@ -58,6 +58,7 @@ from clarify.nets.normalize import state_normalizer
 from clarify.nets.snapshot import TrainerSnapshot
 from clarify.nets.transformer import TransformerBlock, dropout, init_gpt_weights, use_cpu_bf16
 from clarify.policy.base import ContextPolicy, Evaluate, PolicyResult
+from clarify.policy.loop import LoopState, run_updates
 
 LOSS_NAMES = ("loss", "recon", "pref", "norm", "z_star_pref")
 
@@ -444,25 +445,19 @@ class OPPOLearner(TrainerSnapshot):
         if resume is not None:
             self.load_state_dict(resume)
             curve = [(int(step), float(score)) for step, score in resume["curve"]]
-        sums = torch.zeros(len(LOSS_NAMES), device=self.device)
-        count = 0
-        iterator = range(self.steps_done + 1, config.num_updates + 1)
-        if progress:
-            from tqdm.auto import tqdm
+        loop = LoopState(LOSS_NAMES, step=self.steps_done, curve=curve)
 
-            iterator = tqdm(iterator, desc="oppo", unit="update", leave=False)
-        for step in iterator:
-            sums += self.update(preferred, other)
-            count += 1
-            if step % config.eval_every == 0 or step == config.num_updates:
-                losses = dict(zip(LOSS_NAMES, (sums / count).tolist()))
-                sums.zero_()
-                count = 0
-                score = float(evaluate(self.current_policy()))
-                curve.append((step, score))
-                on_eval(step, score, losses)
-                if on_checkpoint is not None:
-                    on_checkpoint({**self.state_dict(), "step": step, "curve": [list(point) for point in curve]})
+        def checkpoint(loop: LoopState) -> dict:
+            return {**self.state_dict(), "step": loop.step, "curve": [list(point) for point in loop.curve]}
+
+        # Losses are averaged between evaluations (log_every = eval_every), so a checkpoint, taken at
+        # an evaluation, never holds a partial sum.
+        run_updates(
+            lambda: self.update(preferred, other), loop,
+            num_updates=config.num_updates, eval_every=config.eval_every, log_every=config.eval_every,
+            device=self.device, evaluate=lambda step: evaluate(self.current_policy()), on_eval=on_eval,
+            checkpoint=checkpoint, on_checkpoint=on_checkpoint, name="oppo", progress=progress,
+        )
         snapshot = OPPOPolicy(
             copy.deepcopy(self.policy).eval(),
             self.z_star.detach().clone(),
@@ -471,7 +466,7 @@ class OPPOLearner(TrainerSnapshot):
             config.context_length,
             config.max_timestep,
         )
-        return PolicyResult(policy=snapshot, curve=curve)
+        return PolicyResult(policy=snapshot, curve=loop.curve)
 
     # -- checkpoints ---------------------------------------------------------------------------
 
