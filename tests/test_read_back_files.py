@@ -65,6 +65,10 @@ def base(tmp_path_factory):
     (root / "sweep").mkdir()
     check_or_write_sweep_file(root / "sweep", grid, ["test"])
     fake_run(root / "sweep" / grid.cells[0].path, method="mr", seed=0)
+    # The cell's summary carries every optional object a real run writes, so each nested field can be spoilt.
+    fake_summary = root / "sweep" / grid.cells[0].path / "summary.json"
+    real = json.loads((root / "finished" / "run" / "summary.json").read_text())
+    fake_summary.write_text(json.dumps(json.loads(fake_summary.read_text()) | {"cost": real["cost"]}))
     (root / "sweep" / "cells.jsonl").write_text(
         '{"time": "t", "cell": "seed0", "status": "submitted"}\n{"time": "t", "cell": "seed0", "status": "finished"}\n')
     return root
