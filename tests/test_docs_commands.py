@@ -96,6 +96,9 @@ CASES: dict[str, Case] = {
         expect='"headroom"',
         slow=True,
     ),
+    "clarify data probe dial-turn.h5 --profile long --seeds 0 --out dial-turn.probe": Case(
+        "parse", "three long-profile trainings (about 15 CPU-minutes); the synopsis case runs the command"
+    ),
     "clarify data info FILE [--json]": Case(
         "run", "the small dataset", (SMALL_DATA,), expect=f'"episodes": {EPISODES}', slow=True
     ),
@@ -172,6 +175,17 @@ CASES: dict[str, Case] = {
         "no Table 1 sweep is committed; the committed baselines sweep (copied) stands in",
         (("sweeps/table1", "baselines"),),
         expect="Table 1: policy performance",
+    ),
+    # -- README: Table 1 on coherent data (issue 18; no cell committed yet)
+    "clarify sweep --tasks dial-turn,hammer,sweep-into --methods mr,clarify,oprl,lire --seeds 0-4 "
+    "--skip-rates 0.5 --feedback 0 --profile long --source coherent --episodes 300 --out sweeps/table1-coherent": Case(
+        "dry-run", "about 10 CPU-hours; the grid is built and listed", expect="60 cells; nothing written"
+    ),
+    "clarify sweep --tasks dial-turn,hammer,sweep-into --methods pt,oppo,iql-gt --seeds 0-2 "
+    "--skip-rates 0.5 --feedback 0 --profile long --source coherent --episodes 300 --extend "
+    "--out sweeps/table1-coherent": Case("parse", "extends the sweep the command before starts (hours)"),
+    "clarify report results/table1-coherent --paper": Case(
+        "parse", "results/table1-coherent is committed once its first cells finish"
     ),
     # -- README: the measured CPU table (its small files are results/table-cpu, copied to sweeps/table-cpu)
     "clarify sweep --tasks dial-turn --methods mr,oprl,clarify,iql-gt --seeds 0,1,2 --skip-rates 0.5 --profile long "
