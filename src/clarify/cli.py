@@ -16,7 +16,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from clarify.configs import PROFILES, ProfileName, RunConfig, resolve, with_segment_length
+from clarify.configs import PROFILES, SCRIPTED_SOURCES, ProfileName, RunConfig, resolve, with_segment_length
 from clarify.errors import ClarifyError, one_line
 
 
@@ -446,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("task", help=f"one of: {', '.join(task_names())}")
     p.add_argument(
         "--source",
-        choices=["scripted", "coherent", "sac"],
+        choices=[*SCRIPTED_SOURCES, "sac"],
         default="scripted",
         help="data source (default: scripted): scripted = the expert spoiled by zero-mean noise; coherent = the "
         "unskilled agent acting on a wrong belief of where the objects are (docs/datasets.md); sac = SAC's buffer",
@@ -595,7 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--source",
-        choices=["auto", "scripted", "coherent", "sac"],
+        choices=["auto", *SCRIPTED_SOURCES, "sac"],
         help="dataset source (auto: scripted for Metaworld, sac for DMControl; coherent: docs/datasets.md)",
     )
     p.add_argument("--quality", type=float, help="dataset quality (default: the paper's per task)")

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from clarify.configs import PROFILES, resolve
+from clarify.configs import PROFILES, RunConfig, resolve
 from clarify.errors import ClarifyError
 from clarify.tasks import check_seed, get_task
 
@@ -58,11 +58,14 @@ def _run_job(job: ProbeJob) -> dict[str, Any]:
     from clarify.pipeline import Run
 
     torch.set_num_threads(1)  # probe workers share the cores, one thread each (NOTES.md: oversubscription)
-    config = resolve(job.profile, {"task": job.task, "method": PROBE_REWARDS[job.row],
-                                   "seed": job.seed, "device": job.device})
+    config = _config(job.row, job.task, job.seed, job.profile, job.device)
     summary = Run(config, job.dataset, job.run_dir, progress=False, profile=job.profile).execute()
     return {"row": job.row, "seed": job.seed, "run_dir": job.run_dir, "score": summary["policy"]["last5_mean"],
             "curve": summary["policy"]["curve"], "wall_time_s": summary.get("wall_time_s")}
+
+
+def _config(row: str, task: str, seed: int, profile: str, device: str) -> RunConfig:
+    return resolve(profile, {"task": task, "method": PROBE_REWARDS[row], "seed": seed, "device": device})
 
 
 def default_out(dataset: str | Path) -> Path:
@@ -109,7 +112,7 @@ def probe(
     spec = get_task(data.task)
     info = data.info()
     for row in rows:  # every run's config is checked before the first one starts
-        resolve(profile, {"task": spec.name, "method": PROBE_REWARDS[row], "seed": seeds[0], "device": device})
+        _config(row, spec.name, seeds[0], profile, device)
     from clarify.runs import check_writable
 
     root = check_writable(Path(out) if out is not None else default_out(dataset))

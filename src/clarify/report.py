@@ -473,8 +473,8 @@ class CellStats:
         if n < 2:
             return None
         half = float(student_t.ppf(0.5 + level / 2, n - 1)) * float(np.std(self.values, ddof=1)) / np.sqrt(n)
-        mean = float(np.mean(self.values))
-        return mean - half, mean + half
+        assert self.mean is not None
+        return self.mean - half, self.mean + half
 
     @property
     def status(self) -> str:

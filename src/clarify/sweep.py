@@ -50,6 +50,7 @@ from clarify.configs import (
     DERIVED_SETTINGS,
     METHOD_SETTINGS,
     PROFILES,
+    SCRIPTED_SOURCES,
     SEED_LIMIT,
     RunConfig,
     as_dict,
@@ -264,8 +265,6 @@ def _asks_queries(method: str) -> bool:
     return getattr(spec, "feedback", getattr(spec, "selector", None)) is not None
 
 
-SCRIPTED_SOURCES = ("scripted", "coherent")
-"""The Metaworld sources of ``clarify.data.scripted`` (its ``SOURCES``; named here without importing it)."""
 
 
 def _default_source(task: str) -> str:

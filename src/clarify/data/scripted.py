@@ -1,6 +1,6 @@
 """Metaworld datasets from the scripted expert, shaped like the replay buffer of a learning SAC agent.
 
-Two sources share this module (``SOURCES``): ``scripted`` spoils the expert with zero-mean noise,
+Two sources share this module (``SCRIPTED_SOURCES``): ``scripted`` spoils the expert with zero-mean noise,
 ``coherent`` gives the unskilled agent coherent bad behaviour (below); both follow the same
 learning curve over the same notional runs.
 
@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
+from clarify.configs import SCRIPTED_SOURCES
 from clarify.data.dataset import RUNS_PER_FILE, OfflineDataset
 from clarify.errors import ClarifyError
 from clarify.runs import RunLock
@@ -123,8 +124,7 @@ class Habit:
 SCHEDULE = Schedule()
 COHERENT = CoherentSchedule()
 METAWORLD_MAX_REWARD = 10.0
-SOURCES = ("scripted", "coherent")
-"""Metaworld sources of this module: the expert spoiled by zero-mean noise, or by coherent failures."""
+
 
 TASK_CALIBRATION: dict[str, TaskCalibration] = {
     # paper quality in the comment; s_half is in env steps of the notional 1M-step run.
@@ -330,8 +330,8 @@ def _rollout_in_worker(plan: EpisodePlan) -> dict[str, np.ndarray]:
 def _check_arguments(
     spec: TaskSpec, quality: float, episodes: int | None, seed: int, workers: int, source: str = "scripted"
 ) -> None:
-    if source not in SOURCES:
-        raise ClarifyError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    if source not in SCRIPTED_SOURCES:
+        raise ClarifyError(f"source must be one of {', '.join(SCRIPTED_SOURCES)}, got {source!r}")
     if spec.suite != "metaworld":
         raise ClarifyError(f"task {spec.name}: the {source} source covers Metaworld tasks only; use --source sac")
     max_quality = RUN_STEPS / STEPS_PER_QUALITY
@@ -353,7 +353,7 @@ def generate_scripted(
     progress: bool = True,
     source: str = "scripted",
 ) -> OfflineDataset:
-    """Roll out the spoiled scripted expert for ``task`` (Metaworld only); ``source`` is one of ``SOURCES``.
+    """Roll out the spoiled scripted expert for ``task`` (Metaworld only); ``source`` is one of ``SCRIPTED_SOURCES``.
 
     ``quality`` defaults to the task's paper quality; ``episodes`` defaults to the full size,
     3 x quality x 100,000 / 500 episodes. The result depends on ``seed`` only, not on ``workers``.
