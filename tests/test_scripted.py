@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -244,6 +246,45 @@ def test_coherent_source_is_deterministic_and_labelled():
     assert not np.array_equal(one.actions, plain.actions)
 
 
+def test_subskill_source_is_coherent_with_every_unskilled_episode_stalling():
+    from clarify.data import scripted
+
+    assert scripted.SUBSKILL == dataclasses.replace(scripted.COHERENT, stall_share=1.0)
+    rng = np.random.default_rng(0)
+    unskilled = Behaviour(random_only=False, offset_halfwidth=0, noise_std=0, random_share=0, skill=0.0)
+    habits = [draw_habit(unskilled, 3, rng, scripted.SUBSKILL) for _ in range(200)]
+    assert all(h is not None and np.isfinite(h.stall_level) for h in habits)
+    coherent = generate_scripted(TASK, episodes=6, seed=5, workers=1, progress=False, source="coherent")
+    subskill = generate_scripted(TASK, episodes=6, seed=5, workers=1, progress=False, source="subskill")
+    assert subskill.source == "subskill"
+    # The same draws: same variations and first observations (only stalls can make the actions differ).
+    np.testing.assert_array_equal(coherent.variation, subskill.variation)
+    np.testing.assert_array_equal(coherent.observations[::500], subskill.observations[::500])
+
+
+def test_an_unskilled_subskill_episode_stops_at_its_plateau(monkeypatch):
+    """Against a schedule that never stalls, the episode is the same until its reward first reaches a
+    plateau level in [1, 6], and holds still after (SUBSKILL.stall_low/high x Metaworld's max reward 10)."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from clarify.data import scripted
+
+    monkeypatch.setattr(scripted, "behaviour_at", lambda progress, task: Behaviour(False, 0.0, 0.0, 0.0, skill=0.0))
+    spec = TASKS[TASK]
+    env = make_env(TASK, 0)
+    decoys = np.stack([env.reset(options={"variation": v})[0] for v in range(50)]).astype(np.float64)
+    plan = scripted.EpisodePlan(run=0, index=0, progress=50_000.0)
+    expert = ENV_POLICY_MAP[spec.env_id]()
+    never = scripted.CoherentSchedule(stall_share=0.0)
+    moving = scripted.rollout_episode(env, expert, spec, plan, 0, decoys, never)
+    stalled = scripted.rollout_episode(env, expert, spec, plan, 0, decoys, scripted.SUBSKILL)
+    differs = np.flatnonzero((moving["actions"] != stalled["actions"]).any(axis=1))
+    assert len(differs), "the subskill episode never stalled"
+    first = differs[0]
+    assert stalled["rewards"][first - 1] >= 1.0 and stalled["rewards"][: first - 1].max() < 6.0
+    np.testing.assert_array_equal(moving["observations"][:first], stalled["observations"][:first])
+
+
 def test_unknown_source_is_refused():
-    with pytest.raises(ClarifyError, match="source must be one of scripted, coherent, got 'noisy'"):
+    with pytest.raises(ClarifyError, match="source must be one of scripted, coherent, subskill, got 'noisy'"):
         generate_scripted(TASK, episodes=1, seed=0, workers=1, progress=False, source="noisy")

@@ -1,8 +1,9 @@
 """Metaworld datasets from the scripted expert, shaped like the replay buffer of a learning SAC agent.
 
-Two sources share this module (``SCRIPTED_SOURCES``): ``scripted`` spoils the expert with zero-mean noise,
-``coherent`` gives the unskilled agent coherent bad behaviour (below); both follow the same
-learning curve over the same notional runs.
+Three sources share this module (``SCRIPTED_SOURCES``): ``scripted`` spoils the expert with zero-mean
+noise, ``coherent`` gives the unskilled agent coherent bad behaviour (below), and ``subskill`` makes
+every unskilled episode also stop after a sub-skill (below); all follow the same learning curve over
+the same notional runs.
 
 LiRE's datasets (NOTES.md) are the first ``quality x 100,000`` steps of each of three 1M-step SAC
 runs, concatenated: 5,000 uniformly random warm-up steps, then an agent that gets better episode by
@@ -28,6 +29,15 @@ their per-step true reward reaches a plateau level (the hand then holds still, k
 Averaged over episodes, the decoys sit at the typical object placement, not at this episode's:
 a policy that imitates the data goes there, while the true reward still tells the completing
 transitions apart.
+
+On tasks whose goal no variation moves (hammer, sweep-into: the expert carries the object to the same
+place in every episode, and hammer's expert does not even read it), a decoy spoils only the reach:
+once the hand is over the object, by chance or noise, the rest of the episode is the expert's, and
+cloning learns it. The ``subskill`` source is ``coherent`` with every unskilled episode stalling at its
+reward plateau (a sub-skill done: reached, grasped or pushed part-way, then stopped), not 30 % of
+them: in the states where the plateau lies, most of the data then holds still, so imitation stops
+there too, while the true reward still marks the transitions that go on. Its episodes draw the same
+numbers as ``coherent``'s, so the two files differ only where an unskilled episode stalls.
 
 Episodes run from poor to good within each notional run, as in a replay buffer. ``quality`` sets
 how far into the run the dataset reaches, so a higher quality holds more skilled episodes.
@@ -123,6 +133,8 @@ class Habit:
 
 SCHEDULE = Schedule()
 COHERENT = CoherentSchedule()
+SUBSKILL = CoherentSchedule(stall_share=1.0)
+"""The ``subskill`` source: every unskilled episode stops at its reward plateau."""
 METAWORLD_MAX_REWARD = 10.0
 
 
@@ -225,12 +237,18 @@ def episode_rng(seed: int, plan: EpisodePlan) -> np.random.Generator:
 
 
 def rollout_episode(
-    env, expert, spec: TaskSpec, plan: EpisodePlan, seed: int, decoys: np.ndarray | None = None
+    env,
+    expert,
+    spec: TaskSpec,
+    plan: EpisodePlan,
+    seed: int,
+    decoys: np.ndarray | None = None,
+    schedule: CoherentSchedule | None = None,
 ) -> dict[str, np.ndarray]:
     """Run one episode of the spoiled expert and return its per-step arrays.
 
-    ``decoys``: the ``coherent`` source's first observation of every task variation (None: the
-    ``scripted`` source)."""
+    ``decoys``: the first observation of every task variation, for the ``coherent`` and ``subskill``
+    sources (None: the ``scripted`` source); ``schedule``: their failures (None: ``COHERENT``)."""
     rng = episode_rng(seed, plan)
     horizon, act_dim = spec.horizon, spec.act_dim
     behaviour = behaviour_at(plan.progress, spec.name)
@@ -241,8 +259,9 @@ def rollout_episode(
     gaussian = behaviour.noise_std * rng.standard_normal((horizon, act_dim))
     take_random = behaviour.random_only | (rng.random(horizon) < behaviour.random_share)
     # The coherent source's draws come after the scripted source's, so scripted files stay as they were.
-    habit = draw_habit(behaviour, variation, rng) if decoys is not None else None
-    hold_jitter = COHERENT.hold_noise_std * rng.standard_normal((horizon, act_dim)) if decoys is not None else None
+    schedule = COHERENT if schedule is None else schedule
+    habit = draw_habit(behaviour, variation, rng, schedule) if decoys is not None else None
+    hold_jitter = schedule.hold_noise_std * rng.standard_normal((horizon, act_dim)) if decoys is not None else None
     stall_level = habit.stall_level if habit is not None else float("inf")
     holding, grip = False, 0.0
 
@@ -302,9 +321,10 @@ def _make_roller(task: str, seed: int, source: str):
     spec = get_task(task)
     env, expert = make_env(spec, seed), ENV_POLICY_MAP[spec.env_id]()  # type: ignore[abstract]
     decoys = None
-    if source == "coherent":  # every variation's first observation: where its objects and goal are
+    if source != "scripted":  # every variation's first observation: where its objects and goal are
         decoys = np.stack([env.reset(options={"variation": v})[0] for v in range(N_VARIATIONS)]).astype(np.float64)
-    return lambda plan: rollout_episode(env, expert, spec, plan, seed, decoys)
+    schedule = SUBSKILL if source == "subskill" else None
+    return lambda plan: rollout_episode(env, expert, spec, plan, seed, decoys, schedule)
 
 
 _worker_roller = None
