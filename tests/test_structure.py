@@ -102,7 +102,6 @@ def test_report_is_imported_only_from_above():
 
 
 PRIVATE_IMPORTS_BEING_REMOVED = {
-    ("clarify.report", "clarify.sweep._cell_settings"): "report is being made to read only a run's files (issue 19)",
     ("clarify.label_app.calibration", "clarify.label_app.service._uvicorn"): "label_app is being edited in parallel",
 }
 """Private names one module still takes from another, each with the change that removes it; none may be added."""

@@ -294,12 +294,30 @@ def _flatten(payload: dict, prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def _paper_budget(task: str) -> int:
-    from clarify.tasks import get_task
+def _budget(task: str, feedback: int | None) -> int:
+    """N_total of a run (``tasks.feedback_budget``: 0 or None is the paper's); a task this version does not know
+    keeps its stored number."""
+    from clarify.tasks import feedback_budget
 
     with contextlib.suppress(ClarifyError):
-        return get_task(task).paper_feedback
-    return 0
+        return feedback_budget(task, feedback or 0)
+    return feedback or 0
+
+
+def _paper_budget(task: str) -> int:
+    return _budget(task, 0)
+
+
+def _nested(flat: dict[str, Any]) -> dict[str, Any]:
+    """``{"a.b": 1}`` -> ``{"a": {"b": 1}}``: the inverse of ``_flatten``."""
+    out: dict[str, Any] = {}
+    for dotted, value in flat.items():
+        node = out
+        *sections, name = dotted.split(".")
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[name] = value
+    return out
 
 
 def _record_from_config(path: Path, config: dict, status: str, summary: dict | None = None,
@@ -312,7 +330,7 @@ def _record_from_config(path: Path, config: dict, status: str, summary: dict | N
     return RunRecord(
         path=path, status=status, task=config["task"], method=config["method"], seed=int(config.get("seed", 0)),
         skip_rate=float(skip) if skip is not None else float("nan"),
-        budget=int(config.get("feedback") or _paper_budget(config["task"])), profile=config.get("profile"),
+        budget=int(_budget(config["task"], config.get("feedback"))), profile=config.get("profile"),
         settings={k: v for k, v in flat.items() if k not in AXIS_KEYS}, summary=summary, error=error,
         dataset_sha256=config.get("dataset_sha256"),
     )
@@ -320,7 +338,7 @@ def _record_from_config(path: Path, config: dict, status: str, summary: dict | N
 
 def _read_run_dir(path: Path) -> RunRecord | None:
     """A record for a run directory, or None when ``path`` is not one of ours."""
-    from clarify.sweep import ERROR_FILE, _cell_settings, read_error_file
+    from clarify.sweep import ERROR_FILE, read_error_file
 
     run = RunDir(path)
     if run.config.is_file() and not run.summary.is_file() and not (path / ERROR_FILE).is_file():
@@ -334,7 +352,7 @@ def _read_run_dir(path: Path) -> RunRecord | None:
     status = "finished" if summary is not None else "failed" if error is not None else "unfinished"
     message = error["error"] if error is not None else None
     if config is None and error is not None and isinstance(error.get("cell"), dict):
-        config = _cell_config(error["cell"], _cell_settings)
+        config = _cell_config(error["cell"])
     if config is None and summary is not None:  # a summary alone: its axes, no settings
         config = {k: summary.get(k) for k in ("task", "method", "seed")}
         config["teacher"] = {"skip_rate": summary.get("skip_rate")}
@@ -343,22 +361,27 @@ def _read_run_dir(path: Path) -> RunRecord | None:
     return _record_from_config(path, config, status, summary, message)
 
 
-def _cell_config(cell: dict, settings_of) -> dict | None:
-    """The config a sweep cell resolves to (for cells that have not written config.json)."""
+def _cell_config(cell: dict) -> dict | None:
+    """The config a sweep cell resolves to (for cells that have not written config.json), from the fields
+    ``sweep.json`` documents for it: its profile, then its axes and its ``overrides`` (dotted settings)."""
     from clarify.configs import as_dict, resolve
 
     try:
-        config = as_dict(resolve(cell["profile"], settings_of(cell)))
+        flat = {"task": cell["task"], "method": cell["method"], "seed": cell["seed"],
+                "teacher.skip_rate": cell["skip_rate"], **cell["overrides"]}
+        if cell["feedback"] is not None:
+            flat["feedback"] = cell["feedback"]
+        config = as_dict(resolve(cell["profile"], _nested(flat)))
     except (ClarifyError, KeyError, TypeError):
         return None
-    config["feedback"] = config["feedback"] or _paper_budget(config["task"])
+    config["feedback"] = _budget(config["task"], config["feedback"])
     config["profile"] = cell["profile"]
     return config
 
 
 def collect_runs(root: str | Path, skip: tuple[Path, ...] = ()) -> tuple[list[RunRecord], dict | None]:
     """Every run under ``root`` (a sweep's cells first, in its order) and the sweep's payload, if any."""
-    from clarify.sweep import DATA_DIR, ERROR_FILE, _cell_settings, load_sweep
+    from clarify.sweep import DATA_DIR, ERROR_FILE, load_sweep
 
     root = Path(root)
     if not root.is_dir():
@@ -371,7 +394,7 @@ def collect_runs(root: str | Path, skip: tuple[Path, ...] = ()) -> tuple[list[Ru
             path = (root / cell["path"]).resolve()
             record = _read_run_dir(path) if path.is_dir() else None
             if record is None:
-                config = _cell_config(cell, _cell_settings)
+                config = _cell_config(cell)
                 record = _record_from_config(path, config, "missing") if config else None
             if record is not None:
                 records.append(record)
