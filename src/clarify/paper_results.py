@@ -12,6 +12,9 @@ from __future__ import annotations
 Stat = tuple[float, float]
 """(mean, std) as printed in the paper."""
 
+TABLE1_METHODS = ("iql-gt", "mr", "oprl", "pt", "oppo", "lire", "clarify")
+"""Table 1's rows in the paper's order (the order of every table's rows)."""
+
 TABLE1: dict[float | None, dict[str, dict[str, Stat]]] = {
     None: {
         "iql-gt": {

@@ -1,0 +1,58 @@
+"""``clarify report DIR``: every table and figure for the runs under a folder, written as Markdown, CSV and PNG."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from clarify.report.ablations import table4, table6
+from clarify.report.figures import plot_sweep
+from clarify.report.records import collect_runs
+from clarify.report.tables import Table, cost_table, human_table, status_table, table1, table2, table3
+from clarify.runs import atomic_write, os_error
+
+
+@dataclass
+class Report:
+    tables: list[Table]
+    files: list[Path]
+
+    @property
+    def markdown(self) -> str:
+        return "\n".join(t.markdown() for t in self.tables)
+
+    @property
+    def warnings(self) -> list[str]:
+        """Every table's left-out runs, each once."""
+        return list(dict.fromkeys(w.removeprefix("- ") for t in self.tables for w in t.warnings))
+
+
+def write_report(root: str | Path, out: str | Path | None = None, paper: bool = False) -> Report:
+    """The paper's tables (Markdown and CSV) and figures for every run under ``root``, into ``out``
+    (default ``root/report``)."""
+    root = Path(root)
+    out = Path(out) if out is not None else root / "report"
+    records, _ = collect_runs(root, skip=(out,))
+    builds = (table1, table2, table3, table4, table6, cost_table)
+    tables = [t for build in builds if (t := build(records, paper)) is not None]
+    if (human := human_table(records)) is not None:
+        tables.append(human)
+    tables.append(status_table(records))
+    try:
+        (out / "figures").mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise os_error(out, error) from None
+    files: list[Path] = []
+    for table in tables:
+        if table.csv_rows:
+            files.append(_write_text(out / f"{table.name}.md", table.markdown()))
+            files.append(_write_text(out / f"{table.name}.csv", table.csv()))
+    report = Report(tables, files)
+    files.append(_write_text(out / "report.md", report.markdown))
+    files += plot_sweep(records, out / "figures")
+    return report
+
+
+def _write_text(path: Path, text: str) -> Path:
+    return atomic_write(path, lambda tmp: tmp.write_text(text))
+
