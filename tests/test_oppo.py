@@ -9,6 +9,7 @@ import torch
 from clarify.data.segments import SegmentIndex
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
+from clarify.policy.base import LabelledPairs
 from clarify.policy.oppo import OPPOConfig, OPPOLearner, OPPOPolicy, norm_loss, triplet_loss
 from conftest import synthetic_dataset
 
@@ -240,9 +241,7 @@ def test_resume_equals_uninterrupted_and_checkpoints_load_weights_only():
     queries, labels = _labels(segments)
     checkpoints, evals = [], []
     result = learner.learn(
-        None,
-        queries,
-        labels,
+        LabelledPairs(queries, labels),
         _fake_evaluate([]),
         lambda s, v, losses: evals.append((s, losses)),
         on_checkpoint=checkpoints.append,
@@ -256,7 +255,7 @@ def test_resume_equals_uninterrupted_and_checkpoints_load_weights_only():
     buffer.seek(0)
     state = torch.load(buffer, weights_only=True)
     _, _, resumed = _learner(seed=77)
-    resumed_result = resumed.learn(None, queries, labels, _fake_evaluate([]), lambda *a: None, resume=state)
+    resumed_result = resumed.learn(LabelledPairs(queries, labels), _fake_evaluate([]), lambda *a: None, resume=state)
     assert resumed_result.curve == result.curve
     for key, value in learner.state_dict()["policy"].items():
         assert torch.equal(value, resumed.state_dict()["policy"][key]), key
@@ -286,7 +285,7 @@ def test_z_star_moves_towards_the_preferred_embeddings():
         return triplet_loss(learner.z_star.detach(), z_plus, z_minus, 1.0).item()
 
     before = margin_violation()
-    learner.learn(None, queries, labels, _fake_evaluate([]), lambda *a: None)
+    learner.learn(LabelledPairs(queries, labels), _fake_evaluate([]), lambda *a: None)
     assert margin_violation() < before
 
 

@@ -2,7 +2,9 @@
 
 A method names, for each part, the factory that builds it: a reward model (``RewardModel``), a
 feedback protocol (``FeedbackProtocol``; with its default selector for pairwise methods), whether
-it trains CLARIFY's trajectory encoder, and a policy learner (``PolicyLearner``).
+it trains CLARIFY's trajectory encoder, and a policy learner (``PolicyLearner``) paired with the
+function that builds the learner's input from what the label rounds left (``PolicyStage``: IQL
+gets the relabelled reward, OPPO the labelled pairs).
 ``pipeline.Run`` runs any composition without knowing its name. Adding a method is a new entry in
 ``METHODS`` and new parts in their rooms.
 
@@ -15,8 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable, Generic, TypeVar
 
+import numpy as np
 import torch
 
 from clarify.configs import RunConfig
@@ -28,7 +31,7 @@ from clarify.feedback.listwise import ListwiseFeedback
 from clarify.feedback.oracle import GroundTruthReward
 from clarify.feedback.protocol import FeedbackProtocol
 from clarify.feedback.teacher import ScriptedTeacher
-from clarify.policy.base import PolicyLearner
+from clarify.policy.base import LabelledPairs, PolicyLearner
 from clarify.policy.learners import IQLLearner
 from clarify.policy.oppo import OPPOLearner
 from clarify.reward.base import RewardModel
@@ -52,9 +55,30 @@ class Ingredients:
     seeds: Seeds
 
 
+@dataclass(frozen=True)
+class LabelRounds:
+    """What the label rounds leave for the policy learner."""
+
+    reward: RewardModel | None
+    """The trained reward model (None: the method has none)."""
+    pairs: LabelledPairs
+    """Every asked pair and its answer."""
+
+
+Data = TypeVar("Data")
+
+
+@dataclass(frozen=True)
+class PolicyStage(Generic[Data]):
+    """A policy learner and the function that builds its input (so the two always fit)."""
+
+    learner: PolicyLearner[Data]
+    inputs: Callable[[LabelRounds], Data]
+
+
 RewardFactory = Callable[[Ingredients], RewardModel]
 FeedbackFactory = Callable[[Ingredients], FeedbackProtocol]
-PolicyFactory = Callable[[Ingredients], PolicyLearner]
+PolicyFactory = Callable[[Ingredients], PolicyStage[Any]]
 
 
 # -- reward models -------------------------------------------------------------------------------
@@ -98,18 +122,36 @@ def listwise(x: Ingredients) -> FeedbackProtocol:
     return ListwiseFeedback(x.config.listwise)
 
 
-# -- policy learners -----------------------------------------------------------------------------
-def iql(x: Ingredients) -> PolicyLearner:
-    return IQLLearner(x.view, x.config.iql, x.config.device, seed=x.seeds.int("policy"))
+# -- policy learners and their inputs ------------------------------------------------------------
+def minmax(x: np.ndarray) -> np.ndarray:
+    lo, hi = float(x.min()), float(x.max())
+    return ((x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)).astype(np.float32)
 
 
-def behaviour_cloning(x: Ingredients) -> PolicyLearner:
+def relabelled_reward(rounds: LabelRounds) -> np.ndarray:
+    """Every transition relabelled by the reward model, min-max scaled to [0, 1] (IQL's input)."""
+    assert rounds.reward is not None, "methods.build_parts pairs this input with a reward model"
+    return minmax(rounds.reward.relabel())
+
+
+def labelled_pairs(rounds: LabelRounds) -> LabelledPairs:
+    """The labels themselves (OPPO's input)."""
+    return rounds.pairs
+
+
+def iql(x: Ingredients) -> PolicyStage[np.ndarray]:
+    return PolicyStage(IQLLearner(x.view, x.config.iql, x.config.device, seed=x.seeds.int("policy")), relabelled_reward)
+
+
+def behaviour_cloning(x: Ingredients) -> PolicyStage[np.ndarray]:
     # IQL's actor loss with beta = 0 weighs every transition exp(0) = 1: plain behaviour cloning.
-    return IQLLearner(x.view, dataclasses.replace(x.config.iql, beta=0.0), x.config.device, seed=x.seeds.int("policy"))
+    config = dataclasses.replace(x.config.iql, beta=0.0)
+    return PolicyStage(IQLLearner(x.view, config, x.config.device, seed=x.seeds.int("policy")), relabelled_reward)
 
 
-def oppo(x: Ingredients) -> PolicyLearner:
-    return OPPOLearner(x.view, x.segments, x.config.oppo, device=x.config.device, seed=x.seeds.int("policy"))
+def oppo(x: Ingredients) -> PolicyStage[LabelledPairs]:
+    learner = OPPOLearner(x.view, x.segments, x.config.oppo, device=x.config.device, seed=x.seeds.int("policy"))
+    return PolicyStage(learner, labelled_pairs)
 
 
 @dataclass(frozen=True)
@@ -121,6 +163,7 @@ class Method:
     feedback: FeedbackFactory | None
     """Builds the feedback protocol (None: the method asks no queries)."""
     policy: PolicyFactory
+    """Builds the policy learner and says how its input is made."""
     uses_encoder: bool = False
     """Trains CLARIFY's trajectory encoder each round."""
     reference: str = ""
@@ -211,7 +254,9 @@ class Parts:
     reward: RewardModel | None
     encoder: EncoderTrainer | None
     feedback: FeedbackProtocol | None
-    policy: PolicyLearner
+    policy: PolicyLearner[Any]
+    policy_inputs: Callable[[LabelRounds], Any]
+    """Builds ``policy``'s input after the label rounds (``PolicyStage.inputs``)."""
 
 
 def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
@@ -252,4 +297,5 @@ def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
             device=config.device,
             seed=ingredients.seeds.int("encoder"),
         )
-    return Parts(method, reward, encoder, feedback, method.policy(ingredients))
+    policy = method.policy(ingredients)
+    return Parts(method, reward, encoder, feedback, policy.learner, policy.inputs)

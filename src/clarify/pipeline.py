@@ -39,7 +39,8 @@ from clarify.feedback.buffer import PreferenceBuffer
 from clarify.feedback.labels import Label, is_answered
 from clarify.feedback.queries import sample_queries
 from clarify.feedback.teacher import ScriptedTeacher, Teacher
-from clarify.methods import Ingredients, Parts, build_parts, get_method
+from clarify.methods import Ingredients, LabelRounds, Parts, build_parts, get_method
+from clarify.policy.base import LabelledPairs
 from clarify.policy.evaluate import PolicyEvaluator
 from clarify.reward.base import RewardModel
 from clarify.runs import RunDir, file_digest, save_npz, save_torch
@@ -137,11 +138,6 @@ COST_SECTIONS = {
     },
 }
 """``summary.json["cost"]``'s fields -> the ``Stopwatch`` section each reports (docs/performance.md)."""
-
-
-def minmax(x: np.ndarray) -> np.ndarray:
-    lo, hi = float(x.min()), float(x.max())
-    return ((x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)).astype(np.float32)
 
 
 class Run:
@@ -443,10 +439,8 @@ class Run:
     # -- phase 2: policy -----------------------------------------------------------------------
     def learn_policy(self) -> dict:
         cfg, spec, parts, cost = self.config, self.spec, self.parts, self.cost
-        rewards = None
-        if parts.reward is not None:
-            with cost.section("relabel"):
-                rewards = minmax(parts.reward.relabel())
+        with cost.section("relabel"):  # the learner's input: the relabelled reward (IQL) or the labels (OPPO)
+            data = parts.policy_inputs(LabelRounds(parts.reward, LabelledPairs(self.buffer.queries, self.buffer.label)))
         resume = self.dir.load_checkpoint(POLICY_CHECKPOINT)
         resumed_step = int(resume["step"]) if resume else 0
         self._resumed = self._resumed or resume is not None
@@ -474,9 +468,7 @@ class Run:
 
         with evaluator, cost.section("policy.updates"):  # all of learn() that no inner section claims
             result = parts.policy.learn(
-                rewards,
-                self.buffer.queries,
-                self.buffer.label,
+                data,
                 evaluate,
                 on_eval,
                 resume=resume,

@@ -1,10 +1,16 @@
-"""The interface every policy learner implements (IQL on a relabelled reward, OPPO on the labels)."""
+"""The interface every policy learner implements: ``PolicyLearner[Data]`` learns from its own input.
+
+Each learner names the one input it reads: IQL the relabelled per-transition reward (an array),
+OPPO the run's labelled pairs (``LabelledPairs``). ``methods.py`` pairs each learner with the
+function that builds its input from what the label rounds left, so the pipeline hands every
+learner its input without knowing which one it is.
+"""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Callable, Protocol, TypeVar
 
 import numpy as np
 
@@ -43,25 +49,38 @@ class PolicyResult:
     """Seconds ``learn`` spent on one-off compilation (``torch.compile``'s first call); 0 when nothing compiled."""
 
 
-class PolicyLearner(Protocol):
+@dataclass(frozen=True)
+class LabelledPairs:
+    """The run's answered queries, the input of a learner that learns from the labels directly (OPPO)."""
+
+    queries: np.ndarray
+    """``(n, 2)`` segment starts of each asked pair."""
+    labels: np.ndarray
+    """``(n,)`` the answers (``feedback.labels.Label`` values, no_cop and EQUAL included)."""
+
+
+Data = TypeVar("Data", contravariant=True)
+"""What a learner learns from: the relabelled reward ``np.ndarray`` (IQL), ``LabelledPairs`` (OPPO)."""
+
+
+class PolicyLearner(Protocol[Data]):
     def learn(
         self,
-        rewards: np.ndarray | None,
-        queries: np.ndarray,
-        labels: np.ndarray,
+        data: Data,
+        /,
         evaluate: Evaluate,
         on_eval: Callable[[int, float, dict], None],
         resume: dict | None = None,
         on_checkpoint: Callable[[dict], None] | None = None,
         progress: bool = False,
     ) -> PolicyResult:
-        """Learn a policy from the view the learner was built on.
+        """Learn a policy from ``data`` on the view the learner was built on.
 
-        ``rewards``: the relabelled per-transition reward in [0, 1] (None for learners that use the
-        labels directly, such as OPPO); ``queries``/``labels``: the run's labelled pairs.
-        ``evaluate`` plays the evaluation episodes; ``on_eval(step, score, losses)`` is called after
-        each. ``on_checkpoint(state)`` is called after each evaluation with a resumable state (plain
-        tensors / dicts / lists) whose ``"step"`` is the number of updates done; passing that state
-        back as ``resume`` continues from it, so a resumed run's curve equals an uninterrupted one's.
+        ``data`` is the learner's own input (``Data``: IQL's relabelled per-transition reward in
+        [0, 1], OPPO's ``LabelledPairs``). ``evaluate`` plays the evaluation episodes;
+        ``on_eval(step, score, losses)`` is called after each. ``on_checkpoint(state)`` is called
+        after each evaluation with a resumable state (plain tensors / dicts / lists) whose ``"step"``
+        is the number of updates done; passing that state back as ``resume`` continues from it, so a
+        resumed run's curve equals an uninterrupted one's.
         """
         ...

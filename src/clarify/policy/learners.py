@@ -13,7 +13,8 @@ from clarify.policy.iql import train_iql
 
 
 class IQLLearner:
-    """IQL (CORL's, fast path) on a fixed view; rewards arrive min-max scaled to [0, 1]."""
+    """IQL (CORL's, fast path) on a fixed view: a ``PolicyLearner[np.ndarray]`` whose input is the relabelled
+    per-transition reward, min-max scaled to [0, 1] (``methods.relabelled_reward``)."""
 
     def __init__(self, view: TransitionView, config: IQLConfig, device: str = "cpu", seed: int = 0):
         self.view, self.config, self.device, self.seed = view, config, device, seed
@@ -21,16 +22,14 @@ class IQLLearner:
 
     def learn(
         self,
-        rewards: np.ndarray | None,
-        queries: np.ndarray,
-        labels: np.ndarray,
+        rewards: np.ndarray,
+        /,
         evaluate: Evaluate,
         on_eval: Callable[[int, float, dict], None],
         resume: dict | None = None,
         on_checkpoint: Callable[[dict], None] | None = None,
         progress: bool = False,
     ) -> PolicyResult:
-        assert rewards is not None, "IQL learns from a relabelled reward"
         view = self.view
         result = train_iql(
             view.observations, view.actions, rewards, view.next_observations, view.terminals, self.config,

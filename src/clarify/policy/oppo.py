@@ -57,7 +57,7 @@ from clarify.feedback.labels import Label
 from clarify.nets.normalize import state_normalizer
 from clarify.nets.snapshot import TrainerSnapshot
 from clarify.nets.transformer import TransformerBlock, dropout, init_gpt_weights, use_cpu_bf16
-from clarify.policy.base import ContextPolicy, Evaluate, PolicyResult
+from clarify.policy.base import ContextPolicy, Evaluate, LabelledPairs, PolicyResult
 from clarify.policy.loop import LoopState, run_updates
 
 LOSS_NAMES = ("loss", "recon", "pref", "norm", "z_star_pref")
@@ -269,7 +269,7 @@ class OPPOPolicy(ContextPolicy):
 
 
 class OPPOLearner(TrainerSnapshot):
-    """OPPO as a ``clarify.policy.base.PolicyLearner``: ``OPPOLearner(view, segments, config, device=, seed=)``.
+    """OPPO as a ``PolicyLearner[LabelledPairs]``: ``OPPOLearner(view, segments, config, device=, seed=)``.
 
     ``segments`` is the run's SegmentIndex (the labelled queries' starts); reconstruction segments
     are drawn from it too. Its length H must equal ``config.context_length`` (the paper's K = H = 50):
@@ -428,19 +428,18 @@ class OPPOLearner(TrainerSnapshot):
 
     def learn(
         self,
-        rewards: np.ndarray | None,
-        queries: np.ndarray,
-        labels: np.ndarray,
+        pairs: LabelledPairs,
+        /,
         evaluate: Evaluate,
         on_eval: Callable[[int, float, dict], None],
         resume: dict | None = None,
         on_checkpoint: Callable[[dict], None] | None = None,
         progress: bool = False,
     ) -> PolicyResult:
-        """``config.num_updates`` updates from the run's labelled pairs (``rewards`` is not used: OPPO has no
-        reward); evaluates every ``eval_every`` updates and after the last, then checkpoints."""
+        """``config.num_updates`` updates from the run's labelled pairs (OPPO has no reward); evaluates every
+        ``eval_every`` updates and after the last, then checkpoints."""
         config = self.config
-        preferred, other = self._triplets(queries, labels)
+        preferred, other = self._triplets(pairs.queries, pairs.labels)
         curve: list[tuple[int, float]] = []
         if resume is not None:
             self.load_state_dict(resume)
