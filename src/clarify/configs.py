@@ -651,6 +651,48 @@ METHOD_SETTINGS: dict[str, MethodSettings] = {
 """Per method, the settings it reads (the README's "Many runs" section says what a sweep does with the rest)."""
 
 
+# -- what each method is made of -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    """What one method of ``clarify.methods.METHODS`` is made of, torch-free, for the tools that must know it
+    without building it (the labelling app; ``sweep`` and ``report`` may); ``methods.build_parts`` builds the
+    encoder and checks the budget from it, and tests/test_methods.py checks it against what ``METHODS`` builds."""
+
+    asks_queries: bool
+    """Runs label rounds (a feedback protocol asks the teacher); False: no label is ever asked."""
+    trains_encoder: bool
+    """Trains CLARIFY's trajectory encoder each round."""
+    needs_ensemble: bool
+    """Its own selector ranks pairs by the disagreement of a reward ensemble (of 2 or more members)."""
+    learns_reward_model: bool
+    """Trains a reward model on the labels (False: the true reward, a constant, or none at all)."""
+    policy_learner: Literal["iql", "oppo"]
+    """iql: IQL on the relabelled reward (bc: with beta = 0); oppo: OPPO on the labelled pairs."""
+
+
+METHOD_INFO: dict[str, MethodInfo] = {
+    "mr": MethodInfo(True, False, False, True, "iql"),
+    "pt": MethodInfo(True, False, False, True, "iql"),
+    "oprl": MethodInfo(True, False, True, True, "iql"),
+    "lire": MethodInfo(True, False, False, True, "iql"),
+    "oppo": MethodInfo(True, False, False, False, "oppo"),
+    "clarify": MethodInfo(True, True, True, True, "iql"),
+    "iql-gt": MethodInfo(False, False, False, False, "iql"),
+    "iql-zero": MethodInfo(False, False, False, False, "iql"),
+    "bc": MethodInfo(False, False, False, False, "iql"),
+}
+"""Per method, what it is made of (fields: ``MethodInfo``; order: the README's method table)."""
+
+
+def method_info(name: str) -> MethodInfo:
+    """What method ``name`` is made of (``ClarifyError`` for a name that is no method)."""
+    if name in METHOD_INFO:
+        return METHOD_INFO[name]
+    raise ClarifyError(f"unknown method {name!r}; available: {', '.join(METHOD_INFO)}")
+
+
 # -- profiles ------------------------------------------------------------------------------------
 
 # The ``fast`` profile's labelling: reward, encoder and baselines sized for minutes on a CPU.

@@ -1,10 +1,13 @@
 """The named methods of the paper's Table 1 as compositions of parts.
 
 A method names, for each part, the factory that builds it: a reward model (``RewardModel``), a
-feedback protocol (``FeedbackProtocol``; with its default selector for pairwise methods), whether
-it trains CLARIFY's trajectory encoder, and a policy learner (``PolicyLearner``) paired with the
+feedback protocol (``FeedbackProtocol``; with its default selector for pairwise methods), and a
+policy learner (``PolicyLearner``) paired with the
 function that builds the learner's input from what the label rounds left (``PolicyStage``: IQL
-gets the relabelled reward, OPPO the labelled pairs).
+gets the relabelled reward, OPPO the labelled pairs). What a method is made of (asks queries, trains
+CLARIFY's trajectory encoder, ...) is also said torch-free in ``configs.METHOD_INFO``, for the tools that
+must know it without building it; ``build_parts`` reads the encoder and the budget check from it, and
+tests/test_methods.py checks the rest against what ``METHODS`` builds.
 ``pipeline.Run`` runs any composition without knowing its name. Adding a method is a new entry in
 ``METHODS`` and new parts in their rooms.
 
@@ -22,7 +25,7 @@ from typing import Any, Callable, Generic, TypeVar
 import numpy as np
 import torch
 
-from clarify.configs import RunConfig
+from clarify.configs import MethodInfo, RunConfig, method_info
 from clarify.data.dataset import TransitionView
 from clarify.data.segments import SegmentIndex
 from clarify.embedding.trainer import EncoderTrainer
@@ -130,7 +133,7 @@ def minmax(x: np.ndarray) -> np.ndarray:
 
 def relabelled_reward(rounds: LabelRounds) -> np.ndarray:
     """Every transition relabelled by the reward model, min-max scaled to [0, 1] (IQL's input)."""
-    assert rounds.reward is not None, "methods.build_parts pairs this input with a reward model"
+    assert rounds.reward is not None, "every method with an IQL learner has a reward model (tests/test_methods.py)"
     return minmax(rounds.reward.relabel())
 
 
@@ -164,9 +167,17 @@ class Method:
     """Builds the feedback protocol (None: the method asks no queries)."""
     policy: PolicyFactory
     """Builds the policy learner and says how its input is made."""
-    uses_encoder: bool = False
-    """Trains CLARIFY's trajectory encoder each round."""
     reference: str = ""
+
+    @property
+    def info(self) -> MethodInfo:
+        """What the method is made of (``configs.METHOD_INFO``)."""
+        return method_info(self.name)
+
+    @property
+    def uses_encoder(self) -> bool:
+        """Trains CLARIFY's trajectory encoder each round."""
+        return self.info.trains_encoder
 
 
 METHODS: dict[str, Method] = {
@@ -218,7 +229,6 @@ METHODS: dict[str, Method] = {
             mlp_ensemble,
             pairwise("rejection"),
             iql,
-            uses_encoder=True,
             reference="Mu et al., ICML 2025",
         ),
         Method("iql-gt", "IQL on the true reward (upper bound)", ground_truth, None, iql),
@@ -261,10 +271,10 @@ class Parts:
 
 def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
     """Check that the method's parts fit the config, then build them (no file is touched)."""
-    config = ingredients.config
+    config, info = ingredients.config, method.info
     if config.device == "cuda" and not torch.cuda.is_available():
         raise ClarifyError("device 'cuda' requested but CUDA is not available here")
-    if method.feedback is not None and budget < config.query_batch:
+    if info.asks_queries and budget < config.query_batch:
         raise ClarifyError(f"feedback budget {budget} is smaller than one round of M = {config.query_batch} queries")
     feedback = method.feedback(ingredients) if method.feedback else None
     if config.selection.selector and not isinstance(feedback, PairwiseSelection):
@@ -274,7 +284,7 @@ def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
     reward = method.reward_model(ingredients) if method.reward_model else None
     if isinstance(feedback, PairwiseSelection):
         selector = feedback.selector
-        if selector.needs_embedding and not method.uses_encoder:
+        if selector.needs_embedding and not info.trains_encoder:
             raise ClarifyError(
                 f"selector {selector.name!r} reads embeddings, but method {method.name!r} trains no encoder"
             )
@@ -289,7 +299,7 @@ def build_parts(method: Method, ingredients: Ingredients, budget: int) -> Parts:
                 "reward.train_rounds=last trains it only after the last"
             )
     encoder = None
-    if method.uses_encoder:
+    if info.trains_encoder:
         encoder = EncoderTrainer(
             ingredients.view,
             ingredients.segments,

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from clarify.configs import RunConfig, from_dict
+from clarify.configs import METHOD_INFO, RunConfig, from_dict, method_info
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label, is_answered
 from clarify.label_app.store import LabelStore, labels_arrays
@@ -94,10 +94,8 @@ def is_human_run(run_dir: str | Path) -> bool:
 def check_asks_queries(method: str) -> None:
     """A human run's method must ask for labels: one whose feedback protocol is None (iql-gt, iql-zero, bc)
     would never show a query."""
-    from clarify.methods import METHODS, get_method
-
-    if get_method(method).feedback is None:
-        asking = [name for name, m in METHODS.items() if m.feedback is not None]
+    if not method_info(method).asks_queries:
+        asking = [name for name, info in METHOD_INFO.items() if info.asks_queries]
         raise ClarifyError(f"method {method!r} asks no queries, so people would have nothing to label; "
                            f"a human run needs one of {', '.join(asking)}")
 
