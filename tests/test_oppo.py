@@ -300,3 +300,108 @@ def test_config_validation_and_a_mismatched_checkpoint():
         other.load_state_dict(learner.state_dict())
     with pytest.raises(ClarifyError, match="context_length"):
         _learner(segment_length=8)
+
+
+# ----------------------------------------------------------------------------------------------
+# The encoder's switches (issue 21.4): OPPO's BERT pools by a sum and uses post-LN blocks
+
+
+def _segment_batch(n=3, length=6, obs_dim=5, act_dim=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, length, obs_dim, generator=g), torch.randn(n, length, act_dim, generator=g),
+            torch.randint(0, 40, (n, length), generator=g))
+
+
+def test_sum_pooling_is_2k_times_the_mean_before_the_projection_to_z():
+    _, _, mean_learner = _learner(seed=4)
+    _, _, sum_learner = _learner(seed=4, pooling="sum")
+    mean_encoder, sum_encoder = mean_learner.encoder.eval(), sum_learner.encoder.eval()
+    batch = _segment_batch(length=TINY["context_length"])
+    for name, value in mean_encoder.state_dict().items():  # the same weights: only the pooling differs
+        assert torch.equal(value, sum_encoder.state_dict()[name]), name
+    with torch.no_grad():
+        mean, total = mean_encoder.pooled(*batch), sum_encoder.pooled(*batch)
+        z = sum_encoder(*batch)
+    tokens = 2 * TINY["context_length"]
+    torch.testing.assert_close(total, tokens * mean, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(total, mean)
+    torch.testing.assert_close(z, sum_encoder.to_z(tokens * mean), rtol=1e-5, atol=1e-5)
+
+
+def _hand_attention(block, x):
+    n, t, width = x.shape
+    heads, head_dim = block.n_heads, width // block.n_heads
+    q, k, v = (y.reshape(n, t, heads, head_dim).transpose(1, 2) for y in block.qkv(x).split(width, dim=-1))
+    probs = torch.softmax(q @ k.transpose(-1, -2) / head_dim**0.5, dim=-1)
+    return block.attn_out((probs @ v).transpose(1, 2).reshape(n, t, width))
+
+
+def _layer_norm(ln, x):
+    return torch.nn.functional.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)
+
+
+@pytest.mark.parametrize("norm", ["post", "pre"])
+def test_a_block_computes_its_layer_norm_form_written_by_hand(norm):
+    from clarify.nets.transformer import TransformerBlock
+
+    torch.manual_seed(0)
+    block = TransformerBlock(16, 2, 32, 0.1, "relu", causal=False, norm=norm).eval()
+    with torch.no_grad():
+        for ln in (block.ln_attn, block.ln_ffn):  # LayerNorms that are not the identity at init
+            ln.weight.uniform_(0.5, 1.5)
+            ln.bias.uniform_(-0.5, 0.5)
+        x = torch.randn(3, 7, 16) * 3 + 1
+        ffn = lambda h: block.ffn_out(torch.relu(block.ffn_in(h)))  # noqa: E731
+        if norm == "post":  # LN(x + Attn(x)), then LN(h + FFN(h))
+            h = _layer_norm(block.ln_attn, x + _hand_attention(block, x))
+            expected = _layer_norm(block.ln_ffn, h + ffn(h))
+        else:  # x + Attn(LN(x)), then h + FFN(LN(h))
+            h = x + _hand_attention(block, _layer_norm(block.ln_attn, x))
+            expected = h + ffn(_layer_norm(block.ln_ffn, h))
+        torch.testing.assert_close(block(x), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_the_post_ln_encoder_has_post_ln_blocks_and_no_final_layer_norm():
+    _, _, learner = _learner(encoder_norm="post")
+    encoder = learner.encoder
+    assert [block.norm for block in encoder.blocks] == ["post"] * TINY["n_layers"]
+    assert isinstance(encoder.ln_final, torch.nn.Identity)
+    assert [block.norm for block in learner.policy.blocks] == ["pre"] * TINY["n_layers"]  # the policy stays GPT's
+    _, _, default = _learner()
+    assert [block.norm for block in default.encoder.blocks] == ["pre"] * TINY["n_layers"]
+    assert isinstance(default.encoder.ln_final, torch.nn.LayerNorm)
+    # The authors' encoder (both switches) trains: every loss of every evaluation is finite.
+    _, segments, authors = _learner(pooling="sum", encoder_norm="post")
+    evals = []
+    authors.learn(LabelledPairs(*_labels(segments)), _fake_evaluate([]), lambda s, v, losses: evals.append(losses))
+    assert len(evals) == 3 and all(np.isfinite(list(losses.values())).all() for losses in evals)
+
+
+def test_the_switches_default_to_today_and_are_validated():
+    from clarify.configs import as_dict, resolve
+
+    for profile in ("paper", "smoke"):
+        oppo = as_dict(resolve(profile, {"method": "oppo"}))["oppo"]  # config.json's "oppo" section
+        assert (oppo["pooling"], oppo["encoder_norm"]) == ("mean", "pre"), profile
+    with pytest.raises(ClarifyError) as error:
+        OPPOConfig(pooling="max")
+    assert str(error.value) == "oppo.pooling must be 'mean' or 'sum', got 'max'"
+    with pytest.raises(ClarifyError) as error:
+        OPPOConfig(encoder_norm="sandwich")
+    assert str(error.value) == "oppo.encoder_norm must be 'pre' or 'post', got 'sandwich'"
+
+
+def test_the_switches_reach_train_and_sweep(tmp_path, capsys):
+    from clarify.cli import main, parse_train
+
+    args = parse_train(["--task", "dial-turn", "--method", "oppo", "--dataset", "d.h5", "--out", "r",
+                        "--oppo.pooling", "sum", "--oppo.encoder_norm", "post"])
+    assert (args.config.oppo.pooling, args.config.oppo.encoder_norm) == ("sum", "post")
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--tasks", "dial-turn", "--methods", "oppo", "--seeds", "0", "--skip-rates", "0.5",
+            "--profile", "smoke", "--set", "oppo.pooling=sum,mean", "--set", "oppo.encoder_norm=post,pre",
+            "--out", str(out), "--dry-run"]
+    assert main(argv) == 0
+    cells = [line for line in capsys.readouterr().out.splitlines() if line.startswith("dial-turn/")]
+    assert sorted(cells) == sorted(f"dial-turn/oppo/eps0.5_encoder_norm={n}_pooling={p}/seed0"
+                                   for p in ("sum", "mean") for n in ("post", "pre"))

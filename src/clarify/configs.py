@@ -499,6 +499,10 @@ class OPPOConfig:
     """Evaluate (and checkpoint) every this many updates and after the last (the paper's IQL protocol)."""
     state_norm_eps: float = 1e-3
     """Added to the dataset state std before dividing."""
+    pooling: Literal["mean", "sum"] = "mean"
+    """How the encoder pools its 2K output tokens before projecting to z: mean, or sum (OPPO's BERT; grows with K)."""
+    encoder_norm: Literal["pre", "post"] = "pre"
+    """Encoder blocks: pre-LN x + Attn(LN(x)), or post-LN LN(x + Attn(x)) and no final LayerNorm (OPPO's BERT)."""
     bf16: Literal["off", "on", "auto"] = "off"
     """CPU bf16 autocast for matmuls in training: "off", "on", or "auto" (CPUs with AMX-BF16 or AVX512-BF16).
     Weights, optimizers, losses and the residual stream stay fp32; evaluation runs in fp32."""
@@ -535,6 +539,10 @@ class OPPOConfig:
             raise ClarifyError(f"oppo.activation must be 'relu' or 'gelu', got {self.activation!r}")
         if self.bf16 not in ("off", "on", "auto"):
             raise ClarifyError(f"oppo.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+        if self.pooling not in ("mean", "sum"):
+            raise ClarifyError(f"oppo.pooling must be 'mean' or 'sum', got {self.pooling!r}")
+        if self.encoder_norm not in ("pre", "post"):
+            raise ClarifyError(f"oppo.encoder_norm must be 'pre' or 'post', got {self.encoder_norm!r}")
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""The project's one transformer stack: pre-LayerNorm attention blocks with generator-driven dropout.
+"""The project's one transformer stack: pre-LayerNorm attention blocks (post-LN on request) with generator-driven
+dropout.
 
 Used by CLARIFY's encoder/decoder (``clarify.embedding.encoder``), the Preference Transformer
 (``clarify.reward.pt``) and OPPO (``clarify.policy.oppo``), so every transformer in the project
@@ -66,20 +67,34 @@ def dropout(x: torch.Tensor, p: float, training: bool, generator: torch.Generato
 
 
 class TransformerBlock(nn.Module):
-    """Pre-LayerNorm block: x + Drop(Attn(LN(x))), then x + Drop(FFN(LN(x))).
+    """Pre-LayerNorm block: x + Drop(Attn(LN(x))), then x + Drop(FFN(LN(x))); with ``norm="post"`` the
+    post-LayerNorm block of the original Transformer and BERT: LN(x + Drop(Attn(x))), then LN(x + Drop(FFN(x))).
 
     ``width`` is the model width (split over ``n_heads``), ``ffn_dim`` the feed-forward width,
     ``dropout`` the rate on attention probabilities and both residual branches, ``activation`` a
-    key of ``ACTIVATIONS`` and ``causal`` whether position t attends only to positions <= t.
+    key of ``ACTIVATIONS`` and ``causal`` whether position t attends only to positions <= t. Both
+    forms hold the same parameters and draw the same dropout masks in the same order.
     """
 
-    def __init__(self, width: int, n_heads: int, ffn_dim: int, dropout: float, activation: str, causal: bool):
+    def __init__(
+        self,
+        width: int,
+        n_heads: int,
+        ffn_dim: int,
+        dropout: float,
+        activation: str,
+        causal: bool,
+        norm: str = "pre",
+    ):
         super().__init__()
         if width % n_heads:
             raise ValueError(f"width {width} is not divisible by n_heads {n_heads}")
+        if norm not in ("pre", "post"):
+            raise ValueError(f"norm must be 'pre' or 'post', got {norm!r}")
         self.n_heads = n_heads
         self.head_dim = width // n_heads
         self.causal = causal
+        self.norm = norm
         self.p = dropout
         self.act = ACTIVATIONS[activation]
         self.ln_attn = nn.LayerNorm(width)
@@ -111,6 +126,10 @@ class TransformerBlock(nn.Module):
         return self.attn_out(out.transpose(1, 2).reshape(n, t, width))
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        if self.norm == "post":
+            x = self.ln_attn(x + dropout(self.attention(x, generator), self.p, self.training, generator))
+            hidden = self.ffn_out(self.act(self.ffn_in(x), inplace=True))
+            return self.ln_ffn(x + dropout(hidden, self.p, self.training, generator))
         x = x + dropout(self.attention(self.ln_attn(x), generator), self.p, self.training, generator)
         hidden = self.ffn_out(self.act(self.ffn_in(self.ln_ffn(x)), inplace=True))
         return x + dropout(hidden, self.p, self.training, generator)

@@ -11,6 +11,8 @@ Networks (all on ``clarify.nets.transformer``; pre-LN, ReLU, dropout from an exp
 - encoder: tokens ``Linear(s_t) + time(t)``, ``Linear(a_t) + time(t)`` (state first, absolute
   in-episode timesteps), LayerNorm, dropout, bidirectional blocks, final LayerNorm, the MEAN over
   the segment's tokens (the original sums, which scales with K: pitfall 3), ``Linear -> z``;
+  ``oppo.pooling=sum`` and ``oppo.encoder_norm=post`` (post-LN blocks, no final LayerNorm) give
+  the original's BERT encoder instead;
 - policy: tokens ``(z, s_t, a_t)`` per step, each ``Linear + time(t)``, the same z repeated at
   EVERY step, causal blocks, final LayerNorm, ``a_t = tanh(Linear(h at the s_t token))``.
 
@@ -88,29 +90,52 @@ def norm_loss(z: torch.Tensor) -> torch.Tensor:
 # Networks
 
 
-def _blocks(config: OPPOConfig, causal: bool) -> nn.ModuleList:
+def _blocks(config: OPPOConfig, causal: bool, norm: str = "pre") -> nn.ModuleList:
     width = config.hidden_dim
     return nn.ModuleList(
         TransformerBlock(
-            width, config.n_heads, config.ffn_multiplier * width, config.dropout, config.activation, causal
+            width, config.n_heads, config.ffn_multiplier * width, config.dropout, config.activation, causal, norm
         )
         for _ in range(config.n_layers)
     )
 
 
 class HindsightEncoder(nn.Module):
-    """I_theta, BERT-like: a segment's (s_t, a_t) tokens with absolute timesteps -> z ``(n, embedding_dim)``."""
+    """I_theta, BERT-like: a segment's (s_t, a_t) tokens with absolute timesteps -> z ``(n, embedding_dim)``.
+
+    ``config.encoder_norm`` picks pre-LN blocks and a final LayerNorm ("pre") or BERT's post-LN blocks,
+    whose last LayerNorm ends the stack ("post"); ``config.pooling`` the mean or the sum of the 2K tokens.
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, config: OPPOConfig):
         super().__init__()
         self.p = config.dropout
+        self.pooling = config.pooling
         self.state_token = nn.Linear(obs_dim, config.hidden_dim)
         self.action_token = nn.Linear(act_dim, config.hidden_dim)
         self.time = nn.Embedding(config.max_timestep, config.hidden_dim)
         self.ln_embed = nn.LayerNorm(config.hidden_dim)
-        self.blocks = _blocks(config, causal=False)
-        self.ln_final = nn.LayerNorm(config.hidden_dim)
+        self.blocks = _blocks(config, causal=False, norm=config.encoder_norm)
+        post = config.encoder_norm == "post"
+        self.ln_final: nn.Module = nn.Identity() if post else nn.LayerNorm(config.hidden_dim)
         self.to_z = nn.Linear(config.hidden_dim, config.embedding_dim)
+
+    def pooled(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """The segment's 2K output tokens pooled into one ``(n, hidden_dim)`` vector (before ``to_z``)."""
+        n, length, _ = states.shape
+        time = self.time(timesteps)
+        tokens = torch.stack([self.state_token(states) + time, self.action_token(actions) + time], dim=2)
+        x = dropout(self.ln_embed(tokens.reshape(n, 2 * length, -1)), self.p, self.training, generator)
+        for block in self.blocks:
+            x = block(x, generator)
+        x = self.ln_final(x)
+        return x.sum(dim=1) if self.pooling == "sum" else x.mean(dim=1)
 
     def forward(
         self,
@@ -119,13 +144,7 @@ class HindsightEncoder(nn.Module):
         timesteps: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        n, length, _ = states.shape
-        time = self.time(timesteps)
-        tokens = torch.stack([self.state_token(states) + time, self.action_token(actions) + time], dim=2)
-        x = dropout(self.ln_embed(tokens.reshape(n, 2 * length, -1)), self.p, self.training, generator)
-        for block in self.blocks:
-            x = block(x, generator)
-        return self.to_z(self.ln_final(x).mean(dim=1))
+        return self.to_z(self.pooled(states, actions, timesteps, generator))
 
 
 class ConditionedPolicy(nn.Module):
