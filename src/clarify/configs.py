@@ -499,6 +499,10 @@ class OPPOConfig:
     """Evaluate (and checkpoint) every this many updates and after the last (the paper's IQL protocol)."""
     state_norm_eps: float = 1e-3
     """Added to the dataset state std before dividing."""
+    pooling: Literal["mean", "sum"] = "mean"
+    """How the encoder pools its 2K output tokens before projecting to z: mean, or sum (OPPO's BERT; grows with K)."""
+    encoder_norm: Literal["pre", "post"] = "pre"
+    """Encoder blocks: pre-LN x + Attn(LN(x)), or post-LN LN(x + Attn(x)) and no final LayerNorm (OPPO's BERT)."""
     bf16: Literal["off", "on", "auto"] = "off"
     """CPU bf16 autocast for matmuls in training: "off", "on", or "auto" (CPUs with AMX-BF16 or AVX512-BF16).
     Weights, optimizers, losses and the residual stream stay fp32; evaluation runs in fp32."""
@@ -535,6 +539,10 @@ class OPPOConfig:
             raise ClarifyError(f"oppo.activation must be 'relu' or 'gelu', got {self.activation!r}")
         if self.bf16 not in ("off", "on", "auto"):
             raise ClarifyError(f"oppo.bf16 must be 'off', 'on' or 'auto', got {self.bf16!r}")
+        if self.pooling not in ("mean", "sum"):
+            raise ClarifyError(f"oppo.pooling must be 'mean' or 'sum', got {self.pooling!r}")
+        if self.encoder_norm not in ("pre", "post"):
+            raise ClarifyError(f"oppo.encoder_norm must be 'pre' or 'post', got {self.encoder_norm!r}")
 
 
 @dataclass
@@ -649,6 +657,48 @@ METHOD_SETTINGS: dict[str, MethodSettings] = {
     "bc": MethodSettings(("iql",), forces=(("iql.beta", 0.0),)),
 }
 """Per method, the settings it reads (the README's "Many runs" section says what a sweep does with the rest)."""
+
+
+# -- what each method is made of -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    """What one method of ``clarify.methods.METHODS`` is made of, torch-free, for the tools that must know it
+    without building it (the labelling app; ``sweep`` and ``report`` may); ``methods.build_parts`` builds the
+    encoder and checks the budget from it, and tests/test_methods.py checks it against what ``METHODS`` builds."""
+
+    asks_queries: bool
+    """Runs label rounds (a feedback protocol asks the teacher); False: no label is ever asked."""
+    trains_encoder: bool
+    """Trains CLARIFY's trajectory encoder each round."""
+    needs_ensemble: bool
+    """Its own selector ranks pairs by the disagreement of a reward ensemble (of 2 or more members)."""
+    learns_reward_model: bool
+    """Trains a reward model on the labels (False: the true reward, a constant, or none at all)."""
+    policy_learner: Literal["iql", "oppo"]
+    """iql: IQL on the relabelled reward (bc: with beta = 0); oppo: OPPO on the labelled pairs."""
+
+
+METHOD_INFO: dict[str, MethodInfo] = {
+    "mr": MethodInfo(True, False, False, True, "iql"),
+    "pt": MethodInfo(True, False, False, True, "iql"),
+    "oprl": MethodInfo(True, False, True, True, "iql"),
+    "lire": MethodInfo(True, False, False, True, "iql"),
+    "oppo": MethodInfo(True, False, False, False, "oppo"),
+    "clarify": MethodInfo(True, True, True, True, "iql"),
+    "iql-gt": MethodInfo(False, False, False, False, "iql"),
+    "iql-zero": MethodInfo(False, False, False, False, "iql"),
+    "bc": MethodInfo(False, False, False, False, "iql"),
+}
+"""Per method, what it is made of (fields: ``MethodInfo``; order: the README's method table)."""
+
+
+def method_info(name: str) -> MethodInfo:
+    """What method ``name`` is made of (``ClarifyError`` for a name that is no method)."""
+    if name in METHOD_INFO:
+        return METHOD_INFO[name]
+    raise ClarifyError(f"unknown method {name!r}; available: {', '.join(METHOD_INFO)}")
 
 
 # -- profiles ------------------------------------------------------------------------------------
