@@ -203,10 +203,12 @@ def _format_setting(value: Any) -> str:
 
 
 def asks_queries(method: str, records: list[RunRecord]) -> bool:
-    """From the summaries (no import of the methods, hence of torch): a method whose finished runs hold
-    no label asks no queries (iql-gt); one with no finished run yet is assumed to ask.
+    """The torch-free method metadata (``configs.method_info``); for a method name it does not know
+    (runs of a method since removed), from the summaries: finished runs without a label ask none."""
+    from clarify.configs import METHOD_INFO
 
-    The one place the report decides it; to be replaced by the torch-free method metadata (issue 19.3)."""
+    if method in METHOD_INFO:
+        return METHOD_INFO[method].asks_queries
     totals = [(r.summary.get("labels") or {}).get("total") for r in records
               if r.method == method and r.summary is not None]
     return not totals or any(totals)
