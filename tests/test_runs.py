@@ -21,6 +21,7 @@ import torch
 from clarify import runs
 from clarify.errors import ClarifyError
 from clarify.runs import (
+    LockHeld,
     RunDir,
     RunLock,
     atomic_write,
@@ -424,6 +425,32 @@ def test_lock_is_exclusive_within_one_process_too(tmp_path):
         one_line(error, f"is in use by pid {os.getpid()}")
     with run.lock():  # released, so free again
         pass
+
+
+def test_wait_takes_the_lock_once_its_holder_is_gone_and_raises_any_other_error_at_once(tmp_path):
+    """A held lock is told apart by its type (LockHeld), not by its message: ``wait`` polls through it only."""
+    import threading
+
+    target = tmp_path / "data.h5"
+    holder = _start_holder(target, "file")
+    taken: list[RunLock] = []
+    waiter = threading.Thread(target=lambda: taken.append(RunLock(target, directory=False).wait(poll_s=0.01)))
+    try:
+        with pytest.raises(LockHeld, match=f"is in use by pid {holder.pid}"):
+            RunLock(target, directory=False).acquire()
+        waiter.start()
+        waiter.join(timeout=0.5)
+        assert waiter.is_alive() and not taken  # the holder lives: still waiting
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    waiter.join(timeout=60)
+    assert taken and taken[0].held and json.loads((tmp_path / "data.h5.lock").read_text())["pid"] == os.getpid()
+    taken[0].release()
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ClarifyError) as error:  # not a held lock: raised, not waited on
+        RunLock(tmp_path / "file" / "run").wait(poll_s=0.01)
+    assert not isinstance(error.value, LockHeld)
 
 
 # -- metrics.jsonl ---------------------------------------------------------------------------------

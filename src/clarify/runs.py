@@ -401,6 +401,10 @@ def _holder_line(lock_file: Path) -> str:
     return f"pid {holder.get('pid', '?')}{where} ({holder.get('command', '?')}, since {holder.get('since', '?')})"
 
 
+class LockHeld(ClarifyError):
+    """Another process holds the lock (the message names it: pid, host, command, since when)."""
+
+
 class RunLock:
     """Exclusive ``flock`` on a run directory or an output file, held while the ``with`` block runs.
 
@@ -432,7 +436,7 @@ class RunLock:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 os.close(fd)
-                raise ClarifyError(
+                raise LockHeld(
                     # No option named: train, sweep, label serve/export/calibrate and data generate lock alike.
                     f"{self.path} is in use by {_holder_line(self.lock_file)}; wait for it to finish or use "
                     f"another {'folder' if self.directory else 'file'}"
@@ -464,6 +468,14 @@ class RunLock:
             raise os_error(self.lock_file, error) from None
         self._fd = fd
         return self
+
+    def wait(self, poll_s: float = 1.0) -> Self:
+        """:meth:`acquire`, waiting while another process holds the lock (any other error is raised)."""
+        while True:
+            try:
+                return self.acquire()
+            except LockHeld:
+                time.sleep(poll_s)
 
     def _close(self, fd: int) -> None:
         with contextlib.suppress(OSError):
