@@ -42,7 +42,7 @@ from clarify.feedback.teacher import ScriptedTeacher, Teacher
 from clarify.methods import Ingredients, Parts, build_parts, get_method
 from clarify.policy.evaluate import PolicyEvaluator
 from clarify.reward.base import RewardModel
-from clarify.runs import RunDir, file_digest, save_npz, save_torch
+from clarify.runs import DEFAULT_IGNORE, RunDir, file_digest, save_npz, save_torch
 from clarify.seeds import Seeds
 from clarify.selection.diagnostics import round_diagnostics
 from clarify.selection.types import SelectionContext
@@ -139,6 +139,22 @@ COST_SECTIONS = {
 """``summary.json["cost"]``'s fields -> the ``Stopwatch`` section each reports (docs/performance.md)."""
 
 
+DATASET_KEYS = ("dataset", "dataset_sha256")
+"""The keys of ``config.json`` that name the run's dataset file and its content."""
+
+
+def config_payload(config: RunConfig, profile: str | None, dataset_path: Path | None = None) -> dict:
+    """What ``config.json`` holds for ``config``: its settings with the budget resolved (0 -> the paper's), the
+    profile, and the dataset's path and sha256 (left out when ``dataset_path`` is None)."""
+    payload = as_dict(config)
+    payload["feedback"] = feedback_budget(config.task, config.feedback)
+    payload["profile"] = profile
+    if dataset_path is not None:
+        payload["dataset"] = str(dataset_path.resolve())
+        payload["dataset_sha256"] = file_digest(dataset_path)
+    return payload
+
+
 def minmax(x: np.ndarray) -> np.ndarray:
     lo, hi = float(x.min()), float(x.max())
     return ((x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)).astype(np.float32)
@@ -201,12 +217,18 @@ class Run:
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def _config_payload(self) -> dict:
-        payload = as_dict(self.config)
-        payload["feedback"] = self.budget
-        payload["profile"] = self.profile
-        payload["dataset"] = str(self.dataset_path.resolve())
-        payload["dataset_sha256"] = file_digest(self.dataset_path)
-        return payload
+        return config_payload(self.config, self.profile, self.dataset_path)
+
+    @staticmethod
+    def finished_summary(config: RunConfig, out_dir: str | Path, profile: str | None = None) -> dict | None:
+        """The summary of ``config``'s finished run in ``out_dir``, or None when it has not finished there: what
+        ``execute`` would answer, without loading a dataset or building a part (so its file and content are not
+        compared; ``execute`` does that). A directory holding another run, or files that do not hold what a run
+        writes, raise the ClarifyError ``execute`` would raise."""
+        run_dir = RunDir(out_dir)
+        if not run_dir.is_finished(config_payload(config, profile), ignore=(*DEFAULT_IGNORE, *DATASET_KEYS)):
+            return None
+        return run_dir.read_summary()
 
     def _scalar(self, tag: str, value: Any, step: int) -> None:
         if self._writer is not None and value is not None:
