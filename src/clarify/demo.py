@@ -1,15 +1,14 @@
 """``clarify demo``: small scripted datasets, then several methods at skip rate 0.5 (``fast`` profile).
 
-Runs go two at a time on the two cores (one torch thread each). While they train, a status line
-per run (method, phase, round or policy step) is read from each run's ``metrics.jsonl``: live on a
-terminal, as plain lines when the output is not one.
+The demo is one preset of the sweep (``clarify.sweep.presets.demo_jobs``), run by the sweep's executor and
+schedule: its datasets first (each once, under a lock), then its runs two at a time on two worker processes.
+While they train, a status line per run (method, phase, round or policy step) is read from each run's
+``metrics.jsonl``: live on a terminal, as plain lines when the output is not one.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import math
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -17,35 +16,12 @@ from pathlib import Path
 from clarify.errors import ClarifyError
 from clarify.report import format_table, plot_comparison
 from clarify.runs import RunDir
+from clarify.sweep import DatasetReady, Job, LocalExecutor, Outcome, Waiting, demo_jobs, run_jobs, stopped_on_exit
+from clarify.sweep import ensure_dataset as ensure_dataset  # the sweep's: the demo's workers make its datasets
 
 DEMO_TASKS = ("dial-turn",)
-DEMO_EPISODES = 300
 DEMO_METHODS = ("mr", "oprl", "clarify")
 DEMO_SKIP_RATE = 0.5
-
-
-def _run_one(task: str, method: str, seed: int, dataset: str, out: str, profile: str, skip_rate: float) -> dict:
-    import torch
-
-    from clarify.configs import resolve
-    from clarify.pipeline import Run
-
-    torch.set_num_threads(1)  # two runs share the two cores
-    config = resolve(profile, {"task": task, "method": method, "seed": seed, "teacher": {"skip_rate": skip_rate}})
-    return Run(config, dataset, out, progress=False, profile=profile).execute()
-
-
-def ensure_dataset(out: Path, task: str, episodes: int = DEMO_EPISODES, seed: int = 0) -> Path:
-    from clarify.data.io import save_dataset
-    from clarify.data.scripted import generate_scripted
-
-    path = out / "data" / f"{task}-scripted-{episodes}ep-seed{seed}.h5"
-    if path.is_file():
-        print(f"using cached dataset {path}")
-        return path
-    print(f"generating {episodes} {task} episodes (scripted expert + behaviour noise) ...")
-    save_dataset(generate_scripted(task, episodes=episodes, seed=seed), path)
-    return path
 
 
 def run_status(root: Path) -> str:
@@ -102,9 +78,9 @@ def _names(values: tuple[str, ...], option: str) -> None:
 
 
 def check_demo(out: Path, tasks: tuple[str, ...], methods: tuple[str, ...], seeds: int, profile: str, workers: int,
-               skip_rate: float) -> None:
-    """Every check a demo's runs would make later, made before any dataset is generated (one ClarifyError line)."""
-    from clarify.configs import resolve
+               skip_rate: float) -> list[Job]:
+    """The demo's runs, after every check they would make later, made before any dataset is generated (one
+    ClarifyError line)."""
     from clarify.methods import get_method
     from clarify.runs import check_writable
     from clarify.tasks import get_task
@@ -124,11 +100,9 @@ def check_demo(out: Path, tasks: tuple[str, ...], methods: tuple[str, ...], seed
         get_method(method)
     if not (math.isfinite(skip_rate) and skip_rate >= 0):
         raise ClarifyError(f"--skip-rate must be a finite number >= 0, got {skip_rate}")
-    for task in tasks:  # the configs the runs will build
-        for method in methods:
-            for seed in range(seeds):
-                resolve(profile, {"task": task, "method": method, "seed": seed, "teacher": {"skip_rate": skip_rate}})
+    jobs = demo_jobs(tasks, methods, seeds, profile, skip_rate)  # builds the configs the runs will use
     check_writable(out)
+    return jobs
 
 
 def run_demo(
@@ -140,33 +114,33 @@ def run_demo(
     workers: int = 2,
     skip_rate: float = DEMO_SKIP_RATE,
 ) -> list[dict]:
-    check_demo(out, tasks, methods, seeds, profile, workers, skip_rate)
+    jobs = check_demo(out, tasks, methods, seeds, profile, workers, skip_rate)
     start = time.time()
     out.mkdir(parents=True, exist_ok=True)
-    datasets = {task: ensure_dataset(out, task) for task in tasks}
-    jobs = [(t, m, s) for t in tasks for s in range(seeds) for m in methods]
-    roots = {f"{t}/{m}-seed{s}": out / t / f"{m}-seed{s}" for t, m, s in jobs}
+    for job in {job.dataset: job for job in jobs}.values():
+        path = out / job.dataset
+        if path.is_file():
+            print(f"using cached dataset {path}")
+        else:
+            print(f"generating {job.data.episodes} {job.data.task} episodes (scripted expert + behaviour noise) ...")
     print(
         f"training {len(jobs)} runs ({', '.join(tasks)} x {', '.join(methods)}; {seeds} seed(s); "
         f"profile {profile}) on {workers} worker processes ..."
     )
-    summaries: list[dict] = []
-    board = StatusBoard(roots)
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {
-            pool.submit(_run_one, t, m, s, str(datasets[t]), str(roots[f"{t}/{m}-seed{s}"]), profile, skip_rate): (
-                t,
-                m,
-                s,
-            )
-            for t, m, s in jobs
-        }
-        pending = set(futures)
-        while pending:
-            done, pending = cf.wait(pending, timeout=2.0)
-            for future in done:
-                summaries.append(future.result())
-            board.update()
+    board = StatusBoard({job.path: out / job.path for job in jobs})
+    failed: dict[str, str] = {}
+    with stopped_on_exit(LocalExecutor(workers)) as executor:
+        for event in run_jobs(jobs, out, executor):
+            if isinstance(event, Waiting | DatasetReady):
+                board.update()
+            elif isinstance(event, Outcome) and event.error is not None:
+                failed[event.job.path] = event.error
+    board.update()
+    if failed:
+        where, error = next(iter(failed.items()))
+        raise ClarifyError(f"{len(failed)} of {len(jobs)} demo runs failed, e.g. {out / where}: {error} (its "
+                           "error.json holds the traceback)")
+    summaries = [RunDir(out / job.path).read_summary() for job in jobs]
     order = {(t, m): i for i, (t, m) in enumerate((t, m) for t in tasks for m in methods)}
     summaries.sort(key=lambda x: (order[(x["task"], x["method"])], x["seed"]))
     print()
