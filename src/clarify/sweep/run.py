@@ -16,7 +16,7 @@ from clarify.runs import RunLock, check_writable
 from clarify.sweep.executor import make_executor, stopped_on_exit
 from clarify.sweep.grid import DATA_DIR, Cell, Grid
 from clarify.sweep.progress import Progress, duration
-from clarify.sweep.schedule import DatasetReady, Outcome, Started, Waiting, run_jobs
+from clarify.sweep.schedule import DatasetReady, Event, Outcome, Started, Waiting, run_jobs
 from clarify.sweep.sweepfile import (
     ERROR_FILE,
     SWEEP_FILE,
@@ -170,7 +170,7 @@ def run_sweep(
     return result
 
 
-def _keep_books(root: Path, event: object, board: Progress, finished: list[str], failed: dict[str, str]) -> None:
+def _keep_books(root: Path, event: Event, board: Progress, finished: list[str], failed: dict[str, str]) -> None:
     """One event of the schedule into ``cells.jsonl``, ``error.json``, the progress board and the result."""
     if isinstance(event, Waiting):
         board.update(event.running, event.pending)
