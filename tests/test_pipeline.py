@@ -57,6 +57,23 @@ def test_run_contract_and_rerun_does_nothing(dataset_path, tmp_path, capsys):
     assert (run.summary.stat().st_mtime_ns, run.metrics.read_text()) == before
 
 
+def test_a_run_written_before_a_setting_existed_is_still_finished(dataset_path, tmp_path, capsys):
+    """config.json without a setting added since (oppo.pooling) is the same run while that setting holds its
+    default: the rerun says "already finished"; with another value for it, the run is refused."""
+    path, _ = dataset_path
+    out = tmp_path / "run"
+    args = ["--task", "dial-turn", "--method", "mr", "--dataset", str(path), "--out", str(out)]
+    assert _train(args) == 0
+    stored = json.loads((out / "config.json").read_text())
+    del stored["oppo"]["pooling"]
+    (out / "config.json").write_text(json.dumps(stored))
+    capsys.readouterr()
+    assert _train(args) == 0
+    assert "already finished" in capsys.readouterr().out
+    assert _train([*args, "--oppo.pooling", "sum"]) == 2
+    assert "(differs in: oppo.pooling)" in capsys.readouterr().err
+
+
 def test_resume_after_interruption_loses_no_label(dataset_path, tmp_path, monkeypatch):
     path, _ = dataset_path
     config = resolve("smoke", {"task": "dial-turn", "method": "mr", "feedback": 150})

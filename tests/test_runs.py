@@ -580,6 +580,28 @@ def test_config_diff_leaves():
     assert config_diff({"a": "x"}, {"a": None}) == ["a"]
 
 
+def test_a_setting_the_stored_config_predates_is_the_same_run_at_its_default(tmp_path):
+    """A config.json written before a setting existed matches a payload holding that setting's default."""
+    defaults = {"reward": {"lr": 3e-4, "activation": "relu"}, "oppo": {"pooling": "mean"}}
+    assert config_diff({"reward": {"lr": 3e-4, "activation": "relu"}}, {"reward": {"lr": 3e-4}}, defaults=defaults) == []
+    # Not at its default, or no default known, or a key only the stored file has: a different run.
+    assert config_diff({"reward": {"lr": 3e-4, "activation": "tanh"}}, {"reward": {"lr": 3e-4}},
+                       defaults=defaults) == ["reward.activation"]
+    assert config_diff({"reward": {"lr": 3e-4, "activation": "relu"}}, {"reward": {"lr": 3e-4}}) == [
+        "reward.activation"]
+    assert config_diff({"reward": {"lr": 3e-4}}, {"reward": {"lr": 3e-4, "activation": "relu"}},
+                       defaults=defaults) == ["reward.activation"]
+    # A whole section the stored file lacks, at its defaults.
+    assert config_diff({"oppo": {"pooling": "mean"}, "seed": 0}, {"seed": 0}, defaults=defaults) == []
+    run = RunDir(tmp_path)
+    run.check_or_write_config(PAYLOAD)
+    newer = {**PAYLOAD, "reward": {**PAYLOAD["reward"], "activation": "relu"}}
+    assert run.check_or_write_config(newer, defaults=defaults) is True
+    with pytest.raises(ClarifyError) as error:
+        run.check_or_write_config(newer)
+    assert "(differs in: reward.activation)" in one_line(error)
+
+
 def test_a_finished_directory_answers_only_for_its_own_run(tmp_path):
     run = RunDir(tmp_path)
     assert run.is_finished(PAYLOAD) is False

@@ -22,6 +22,8 @@ The pipeline knows no method by name: the method's parts decide what happens in 
 
 from __future__ import annotations
 
+import functools
+import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -43,7 +45,7 @@ from clarify.methods import Ingredients, LabelRounds, Parts, build_parts, get_me
 from clarify.policy.base import LabelledPairs
 from clarify.policy.evaluate import PolicyEvaluator
 from clarify.reward.base import RewardModel
-from clarify.runs import DEFAULT_IGNORE, RunDir, file_digest, save_npz, save_torch
+from clarify.runs import DEFAULT_IGNORE, RunDir, file_digest, jsonable, save_npz, save_torch
 from clarify.seeds import Seeds
 from clarify.selection.diagnostics import round_diagnostics
 from clarify.selection.types import SelectionContext
@@ -156,6 +158,13 @@ def config_payload(config: RunConfig, profile: str | None, dataset_path: Path | 
     return payload
 
 
+@functools.cache
+def setting_defaults() -> dict:
+    """Every setting's default, laid out as ``config.json``: a stored config that predates a setting is
+    the same run as one holding that setting's default (``runs.config_diff``)."""
+    return json.loads(json.dumps(jsonable(as_dict(RunConfig()))))
+
+
 class Run:
     """One run of Algorithm 1 on one dataset, resumable after every round and every evaluation."""
 
@@ -222,7 +231,8 @@ class Run:
         compared; ``execute`` does that). A directory holding another run, or files that do not hold what a run
         writes, raise the ClarifyError ``execute`` would raise."""
         run_dir = RunDir(out_dir)
-        if not run_dir.is_finished(config_payload(config, profile), ignore=(*DEFAULT_IGNORE, *DATASET_KEYS)):
+        payload = config_payload(config, profile)
+        if not run_dir.is_finished(payload, ignore=(*DEFAULT_IGNORE, *DATASET_KEYS), defaults=setting_defaults()):
             return None
         return run_dir.read_summary()
 
@@ -512,7 +522,7 @@ class Run:
         server calls it once and then drives ``pending()`` / ``answer()``.
         """
         self.dir.create()
-        self.dir.check_or_write_config(self._payload)
+        self.dir.check_or_write_config(self._payload, defaults=setting_defaults())
         from torch.utils.tensorboard import SummaryWriter
 
         self._writer = SummaryWriter(str(self.dir.tensorboard))
@@ -522,7 +532,7 @@ class Run:
         """Run to completion (or resume) and return the summary."""
         self.dir.check_writable()
         with self.dir.lock():
-            if self.dir.is_finished(self._payload):
+            if self.dir.is_finished(self._payload, defaults=setting_defaults()):
                 return self.dir.read_summary()
             start = time.time()
             self.open()

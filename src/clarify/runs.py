@@ -510,18 +510,30 @@ def exclusive_lock(path: PathLike, *, directory: bool = True) -> Iterator[RunLoc
 # --------------------------------------------------------------------------------------------------
 
 
-def config_diff(mine: Any, theirs: Any, prefix: str = "") -> list[str]:
-    """Dotted paths of the leaves where two JSON-like configs differ (a key on one side only counts)."""
+def config_diff(mine: Any, theirs: Any, prefix: str = "", defaults: Any = None) -> list[str]:
+    """Dotted paths of the leaves where two JSON-like configs differ (a key on one side only counts).
+
+    ``defaults`` (same layout as ``mine``): a key that ``theirs`` (the stored config) lacks is no
+    difference when ``mine`` holds that key's default there. The stored config was then written before
+    the setting existed, and a new setting's default keeps the behaviour that came before it, so the
+    run is the same one (resuming it, or a sweep counting it finished, stays possible).
+    """
     if isinstance(mine, dict) and isinstance(theirs, dict):
         changed: list[str] = []
         for key in sorted(set(mine) | set(theirs), key=str):
             where = f"{prefix}.{key}" if prefix else str(key)
+            default = defaults.get(key, _NO_DEFAULT) if isinstance(defaults, dict) else _NO_DEFAULT
+            if key in mine and key not in theirs and default is not _NO_DEFAULT and _same_leaf(mine[key], default):
+                continue
             if key not in mine or key not in theirs:
                 changed.append(where)
             else:
-                changed.extend(config_diff(mine[key], theirs[key], where))
+                changed.extend(config_diff(mine[key], theirs[key], where, None if default is _NO_DEFAULT else default))
         return changed
     return [] if _same_leaf(mine, theirs) else [prefix or "<config>"]
+
+
+_NO_DEFAULT = object()
 
 
 def _same_leaf(a: Any, b: Any) -> bool:
@@ -603,36 +615,44 @@ class RunDir:
     def write_summary(self, summary: dict) -> Path:
         return write_json(self.summary, summary)
 
-    def config_differences(self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE) -> list[str]:
-        """Dotted keys where ``payload`` differs from the stored config.json (which must exist)."""
+    def config_differences(
+        self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE, defaults: dict | None = None
+    ) -> list[str]:
+        """Dotted keys where ``payload`` differs from the stored config.json (which must exist); a setting
+        the stored file lacks is no difference where ``payload`` holds its value in ``defaults``."""
         ignore = tuple(ignore)
-        return config_diff(_without(payload, ignore), _without(self.read_config(), ignore))
+        return config_diff(_without(payload, ignore), _without(self.read_config(), ignore), defaults=defaults)
 
-    def _require_same_config(self, payload: dict, ignore: Iterable[str]) -> None:
-        changed = self.config_differences(payload, ignore)
+    def _require_same_config(self, payload: dict, ignore: Iterable[str], defaults: dict | None) -> None:
+        changed = self.config_differences(payload, ignore, defaults)
         if changed:
             raise ClarifyError(
                 f"{self.root} holds a run with a different config (differs in: {', '.join(changed)}); "
                 "use another --out or the same options"
             )
 
-    def check_or_write_config(self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE) -> bool:
+    def check_or_write_config(
+        self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE, defaults: dict | None = None
+    ) -> bool:
         """Write config.json when absent (returns False); when present, it must equal ``payload``
-        apart from the ``ignore``d dotted keys (returns True) or a ClarifyError lists what differs."""
+        apart from the ``ignore``d dotted keys and settings it predates that hold their ``defaults``
+        (returns True), or a ClarifyError lists what differs."""
         if self.config.exists():
-            self._require_same_config(payload, ignore)
+            self._require_same_config(payload, ignore, defaults)
             return True
         write_json(self.config, payload)
         return False
 
-    def is_finished(self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE) -> bool:
+    def is_finished(
+        self, payload: dict, ignore: Iterable[str] = DEFAULT_IGNORE, defaults: dict | None = None
+    ) -> bool:
         """True when this directory holds the finished run of ``payload``.
 
         A directory holding another run (another task, method, dataset content, ...) raises the
         same ClarifyError as :meth:`check_or_write_config`, finished or not: it answers only for its own run.
         """
         if self.config.exists():
-            self._require_same_config(payload, ignore)
+            self._require_same_config(payload, ignore, defaults)
             return self.summary.exists()
         if self.summary.exists():
             raise ClarifyError(f"{self.root}: has summary.json but no config.json; use another --out")
