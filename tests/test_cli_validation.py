@@ -19,8 +19,8 @@ def dataset_file(tmp_path_factory):
     return save_dataset(synthetic_dataset(episodes=3, length=500, seed=1), tmp_path_factory.mktemp("d") / "d.h5")
 
 
-# Each bad option and the whole reason it is refused (the text after "clarify: error: "), so an
-# unrelated failure that happens to name the same field cannot pass for it.
+# Each bad option and the whole line that refuses it (after "clarify: error: "; {dataset} is the file), so
+# an unrelated failure that happens to name the same field cannot pass for it.
 BAD_OPTIONS = [
     (["--selection.selector", "bogus"], "invalid choice 'bogus' for argument '--selection.selector'. "
      "Expected one of ('', 'uniform', 'disagreement', 'rejection', 'density')."),
@@ -53,10 +53,10 @@ BAD_OPTIONS = [
     (["--teacher.myopic_discount", "0"], "teacher.myopic_discount must be in (0, 1], got 0.0"),
     (["--device", "tpu"], "invalid choice 'tpu' for argument '--device'. Expected one of ('cpu', 'cuda')."),
     (["--profile", "huge"], "unknown profile 'huge'; known: paper, fast, long, smoke"),
-    (["--method", "best"], "unknown method 'best'; available: mr, pt, oprl, lire, oppo, clarify, iql-gt"),
+    (["--method", "best"], "unknown method 'best'; available: mr, pt, oprl, lire, oppo, clarify, iql-gt, iql-zero, bc"),
     (["--task", "reach"], "unknown task 'reach'; known tasks: box-close, dial-turn, drawer-open, handle-pull-side, "
      "hammer, peg-insert-side, sweep-into, cheetah-run, walker-walk"),
-    (["--task", "hammer"], "dataset is for task 'dial-turn', but the run asks for 'hammer'"),
+    (["--task", "hammer"], "{dataset}: dataset is for task 'dial-turn', but the run asks for 'hammer'"),
     (["--method", "mr", "--selection.selector", "rejection"],
      "selector 'rejection' reads embeddings, but method 'mr' trains no encoder"),
     (["--method", "mr", "--selection.selector", "density"],
@@ -105,9 +105,7 @@ def train_argv(dataset_file, out, extra: list[str]) -> list[str]:
 def test_bad_option_exits_2_with_one_line_and_writes_nothing(dataset_file, tmp_path, capsys, extra, message):
     out = tmp_path / "run"
     assert main(train_argv(dataset_file, out, extra)) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("clarify: error: ") and err.count("\n") == 1 and "Traceback" not in err, err
-    assert message in err, err
+    assert capsys.readouterr().err == f"clarify: error: {message.format(dataset=dataset_file)}\n"
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import pytest
 
 from clarify.cli import main, parse
+from clarify.errors import ClarifyError
 from test_lire import write_lire_dir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -380,8 +381,8 @@ def test_doc_command(command, case, workspace, request, monkeypatch, capsys):
     if case.how == "parse":
         try:
             parse(argv)
-        except SystemExit as exc:  # argparse refused an option and printed why
-            pytest.fail(f"clarify {' '.join(argv)}: exit {exc.code}: {capsys.readouterr().err}")
+        except ClarifyError as exc:  # the parser refused an option, or a value of the wrong type
+            pytest.fail(f"clarify {' '.join(argv)}: {exc}")
         return
     if case.how == "dry-run":
         argv = [*argv, "--dry-run"]

@@ -1,8 +1,11 @@
-"""The ``clarify`` command: parse, call, print. Errors a user can cause exit 2 with one line."""
+"""The ``clarify`` command: parse, call, print. Errors a user can cause exit 2 with one line.
+
+Every command is parsed by tyro from the dataclass of its options below (a field's doc is its
+``--help`` line); ``clarify train``'s settings are the config dataclasses of ``clarify.configs``.
+"""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import io
@@ -12,12 +15,20 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, Union
 
 import tyro
 
-from clarify.configs import PROFILES, SCRIPTED_SOURCES, ProfileName, RunConfig, resolve, with_segment_length
+from clarify.configs import PROFILES, ProfileName, RunConfig, ScriptedSource, resolve, with_segment_length
 from clarify.errors import ClarifyError, one_line
+
+Device = Literal["cpu", "cuda"]
+
+
+def _named(metavar: str | None, hint: str | None = None) -> Any:
+    """An option's placeholder in ``--help`` (None: its type's) and, for an option whose default is None,
+    what None means."""
+    return tyro.conf.arg(metavar=metavar, help_behavior_hint=hint)
 
 
 def _print_json(payload: dict) -> None:
@@ -27,7 +38,15 @@ def _print_json(payload: dict) -> None:
 
 
 # -- tasks -------------------------------------------------------------------------------------
-def cmd_tasks(args: argparse.Namespace) -> int:
+@dataclass
+class TasksArgs:
+    """List the tasks, their dims and the paper's dataset quality and budget."""
+
+    json: bool = False
+    """Print one JSON object."""
+
+
+def cmd_tasks(args: TasksArgs) -> int:
     from clarify.tasks import TASKS
 
     rows = [spec.to_dict() for spec in TASKS.values()]
@@ -78,7 +97,34 @@ def _report(info: dict, path: Path, as_json: bool) -> int:
     return 0
 
 
-def cmd_data_generate(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class DataGenerateArgs:
+    """Generate an offline dataset (HDF5): a noisy scripted expert, or SAC's replay buffer (LiRE's recipe)."""
+
+    task: Annotated[str, tyro.conf.Positional, _named("TASK")]
+    """The task (`clarify tasks` lists them)."""
+    out: Annotated[str, _named("FILE")]
+    """Output .h5 file."""
+    source: Literal[ScriptedSource, "sac"] = "scripted"
+    """scripted: the expert spoiled by zero-mean noise; coherent: acting on a wrong belief (docs/datasets.md); sac."""
+    quality: Annotated[float | None, _named("Q", "(default: the paper's for the task)")] = None
+    """LiRE-style quality q."""
+    episodes: Annotated[int | None, _named("N", "(default: the quality's full size)")] = None
+    """scripted: draw N episodes with the same mix instead of the full size."""
+    steps: Annotated[int | None, _named("N", "(default: quality x 100,000)")] = None
+    """sac: env steps per SAC seed (e.g. 20000 for a small run)."""
+    device: Device = "cpu"
+    """sac: device of the SAC updates."""
+    seed: Annotated[int, _named("S")] = 0
+    """Seed."""
+    workers: Annotated[int, _named("N")] = 2
+    """Parallel worker processes."""
+    json: bool = False
+    """Print the dataset summary as one JSON object."""
+
+
+def cmd_data_generate(args: DataGenerateArgs) -> int:
     from clarify.feedback.stats import no_cop_share
     from clarify.tasks import get_task
 
@@ -115,7 +161,24 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
     return _report(info, out, args.json)
 
 
-def cmd_data_import_lire(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class DataImportLireArgs:
+    """Convert LiRE's pickled SAC replay buffers into the project format."""
+
+    directory: Annotated[str, tyro.conf.Positional, _named("DIR")]
+    """Folder holding saved_replay_buffer_1000000_seed{0,1,2}.pkl."""
+    task: Annotated[str, _named("TASK")]
+    """Task the buffers belong to."""
+    out: Annotated[str, _named("FILE")]
+    """Output .h5 file."""
+    quality: Annotated[float | None, _named("Q", "(default: the paper's for the task)")] = None
+    """Keep quality x 100,000 steps per seed."""
+    json: bool = False
+    """Print the dataset summary as one JSON object."""
+
+
+def cmd_data_import_lire(args: DataImportLireArgs) -> int:
     from clarify.data.io import check_writable, save_dataset
     from clarify.data.lire import import_lire
 
@@ -127,7 +190,17 @@ def cmd_data_import_lire(args: argparse.Namespace) -> int:
     return _report(info, out, args.json)
 
 
-def cmd_data_info(args: argparse.Namespace) -> int:
+@dataclass
+class DataInfoArgs:
+    """Summarise a dataset file (validates it)."""
+
+    file: Annotated[str, tyro.conf.Positional, _named("FILE")]
+    """Dataset file (.h5)."""
+    json: bool = False
+    """Print one JSON object."""
+
+
+def cmd_data_info(args: DataInfoArgs) -> int:
     from clarify.data.io import load_dataset
     from clarify.feedback.stats import no_cop_share
 
@@ -137,7 +210,31 @@ def cmd_data_info(args: argparse.Namespace) -> int:
     return _report(info, path, args.json)
 
 
-def cmd_data_probe(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class DataProbeArgs:
+    """How much the file's reward matters: policy success with the true reward, a constant reward and behaviour
+    cloning (the dataset's headroom, docs/datasets.md)."""
+
+    file: Annotated[str, tyro.conf.Positional, _named("FILE")]
+    """Dataset file (.h5)."""
+    profile: ProfileName = "long"
+    """Run profile of each training."""
+    seeds: Annotated[str, _named("S1,S2")] = "0"
+    """Comma-separated seeds."""
+    rows: Annotated[str, _named("ROWS")] = "true,zero,bc"
+    """Which trainings, comma-separated: true, zero, bc."""
+    workers: Annotated[int, _named("N")] = 1
+    """Trainings run in parallel, one thread each."""
+    device: Device = "cpu"
+    """Device of the trainings."""
+    out: Annotated[str | None, _named("DIR", "(default: FILE.probe/)")] = None
+    """Directory of the probe's runs and probe.json."""
+    json: bool = False
+    """Print the figures as one JSON object."""
+
+
+def cmd_data_probe(args: DataProbeArgs) -> int:
     from clarify.probe import format_probe, probe
 
     seeds = tuple(_int_list(args.seeds, "--seeds"))
@@ -164,7 +261,27 @@ def _int_list(text: str, option: str) -> list[int]:
         raise ClarifyError(f"{option} takes comma-separated integers, got {text!r}") from None
 
 
-def cmd_data_render(args: argparse.Namespace) -> int:
+@dataclass
+class DataRenderArgs:
+    """Render a stored segment to a PNG strip or a video (MP4/GIF)."""
+
+    file: Annotated[str, tyro.conf.Positional, _named("FILE")]
+    """Dataset file (.h5)."""
+    start: Annotated[int, _named("T")]
+    """First transition of the segment."""
+    out: Annotated[str, _named("FILE")]
+    """Output file: .png, .mp4 or .gif."""
+    length: Annotated[int, _named("N")] = 50
+    """Steps."""
+    size: Annotated[int, _named("PIXELS")] = 128
+    """Frame size in pixels."""
+    tiles: Annotated[int, _named("N")] = 8
+    """Frames in a PNG strip."""
+    fps: Annotated[int, _named("N")] = 33
+    """Video frame rate (33: 1.5 s per 50 steps)."""
+
+
+def cmd_data_render(args: DataRenderArgs) -> int:
     from clarify.data.io import load_dataset
     from clarify.data.render import write_render
 
@@ -173,6 +290,22 @@ def cmd_data_render(args: argparse.Namespace) -> int:
     frames = write_render(dataset, args.start, args.length, out, size=args.size, tiles=args.tiles, fps=args.fps)
     print(f"wrote {frames} frames of segment [{args.start}, {args.start + args.length}) to {out}")
     return 0
+
+
+DataCommand = Union[
+    Annotated[DataGenerateArgs, tyro.conf.subcommand("generate")],
+    Annotated[DataImportLireArgs, tyro.conf.subcommand("import-lire")],
+    Annotated[DataInfoArgs, tyro.conf.subcommand("info")],
+    Annotated[DataProbeArgs, tyro.conf.subcommand("probe")],
+    Annotated[DataRenderArgs, tyro.conf.subcommand("render")],
+]
+
+
+@dataclass
+class DataArgs:
+    """Generate, import and inspect offline datasets."""
+
+    command: Annotated[DataCommand, tyro.conf.arg(name="")]
 
 
 # -- train -------------------------------------------------------------------------------------
@@ -204,38 +337,6 @@ def _profile_in(argv: list[str]) -> str:
     return "paper"
 
 
-def _tyro_message(text: str) -> str:
-    """tyro's boxed error message as one line."""
-    lines = [re.sub(r"[\u2500-\u257f]", " ", line).strip() for line in text.splitlines()]
-    # A box's inner rules (or, written to a stream that is not a terminal, its dashed ones) are no text.
-    kept = [line for line in lines if line.strip("-= ") and not line.startswith("For full helptext")]
-    if len(kept) > 1 and kept[1].lower().startswith(kept[0].lower()):
-        kept = kept[1:]  # the box title repeats the message's first words
-    return one_line(" ".join(kept), limit=None)
-
-
-def parse_train(argv: list[str]) -> TrainArgs:
-    """Parse ``clarify train`` options with tyro; a bad option is one ClarifyError line."""
-    profile = _profile_in(argv)
-    if profile not in PROFILES:
-        raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
-    default = TrainArgs(
-        dataset=tyro.MISSING,
-        out=tyro.MISSING,
-        profile=profile,  # type: ignore[arg-type]
-        config=dataclasses.replace(resolve(profile), task=tyro.MISSING, method=tyro.MISSING),  # type: ignore[arg-type]
-    )
-    errors = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(errors):
-            args = tyro.cli(TrainArgs, args=argv, default=default, prog="clarify train", use_underscores=True)
-    except SystemExit as exc:
-        if exc.code:
-            raise ClarifyError(_tyro_message(errors.getvalue()) or "invalid options") from None
-        raise
-    return dataclasses.replace(args, config=with_segment_length(args.config))
-
-
 def cmd_train(args: TrainArgs) -> int:
     from clarify.label_app import is_human_run
     from clarify.pipeline import Run
@@ -263,7 +364,15 @@ def cmd_train(args: TrainArgs) -> int:
     return 0
 
 
-def cmd_plot(args: argparse.Namespace) -> int:
+@dataclass
+class PlotArgs:
+    """Redraw a run directory's figures."""
+
+    run_dir: Annotated[str, tyro.conf.Positional, _named("RUN_DIR")]
+    """Run directory."""
+
+
+def cmd_plot(args: PlotArgs) -> int:
     from clarify.report import plot_run
 
     for path in plot_run(args.run_dir):
@@ -271,7 +380,30 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class DemoArgs:
+    """The embedded default end to end (or `demo quad`: the paper's intuitive example)."""
+
+    which: Annotated[Literal["main", "quad"], tyro.conf.Positional] = "main"
+    """main: datasets, trainings and a report; quad: the paper's intuitive example."""
+    out: Annotated[str | None, _named("DIR", "(default: runs/demo or runs/quad-example)")] = None
+    """Output folder."""
+    seeds: Annotated[int, _named("N")] = 1
+    """Seeds per method."""
+    tasks: Annotated[str, _named("T1,T2")] = "dial-turn"
+    """Comma-separated tasks."""
+    methods: Annotated[str, _named("M1,M2")] = "mr,oprl,clarify"
+    """Comma-separated methods."""
+    profile: ProfileName = "fast"
+    """Profile of every run."""
+    skip_rate: Annotated[float, _named("EPS")] = 0.5
+    """Teacher skip rate epsilon."""
+    workers: Annotated[int, _named("N")] = 2
+    """Runs trained at the same time."""
+
+
+def cmd_demo(args: DemoArgs) -> int:
     if args.which == "quad":
         from clarify.embedding.quad_example import run_quad_example
 
@@ -297,7 +429,45 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # -- human labelling ---------------------------------------------------------------------------
-def cmd_label_serve(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class ServerOptions:
+    host: Annotated[str, _named("ADDR")] = "127.0.0.1"
+    """Bind address (others than localhost need --token)."""
+    port: Annotated[int, _named("PORT")] = 8000
+    """Port."""
+    token: Annotated[str | None, _named("TOKEN", "(required off localhost)")] = None
+    """Secret every request must carry."""
+    video_size: Annotated[int, _named("PIXELS")] = 256
+    """Video frame size in pixels."""
+
+
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class LabelServeArgs:
+    """Start (or resume) a run whose teacher is a person, and serve its page."""
+
+    run: Annotated[str, _named("RUN_DIR")]
+    """Run directory (new or existing)."""
+    # No defaults here: on an existing run an option given must equal the stored run's (None: not given).
+    task: Annotated[str | None, _named("TASK", "(new runs)")] = None
+    """The task."""
+    method: Annotated[str | None, _named("METHOD", "(new runs)")] = None
+    """The method choosing the queries (e.g. clarify, oprl, mr)."""
+    dataset: Annotated[str | None, _named("FILE", "(new runs)")] = None
+    """The dataset .h5 file."""
+    profile: Annotated[ProfileName | None, _named(None, "(new runs; default: fast)")] = None
+    """Profile."""
+    feedback: Annotated[int | None, _named("N", "(new runs; default: 100, the paper's)")] = None
+    """Labels in all."""
+    query_batch: Annotated[int | None, _named("M", "(new runs; default: 20)")] = None
+    """Labels per batch M."""
+    seed: Annotated[int | None, _named("S", "(new runs; default: 0)")] = None
+    """Seed."""
+    server: Annotated[ServerOptions, tyro.conf.arg(name="")] = field(default_factory=ServerOptions)
+
+
+def cmd_label_serve(args: LabelServeArgs) -> int:
     from clarify.label_app import serve
     from clarify.label_app.service import check_resume_options
 
@@ -326,25 +496,41 @@ def cmd_label_serve(args: argparse.Namespace) -> int:
         )
     serve(
         args.run,
-        host=args.host,
-        port=args.port,
-        token=args.token,
+        host=args.server.host,
+        port=args.server.port,
+        token=args.server.token,
         config=config,
         dataset=args.dataset,
         profile=(args.profile or "fast") if config is not None else None,
-        video_size=args.video_size,
+        video_size=args.server.video_size,
     )
     return 0
 
 
-def cmd_label_export(args: argparse.Namespace) -> int:
+@dataclass
+class LabelExportArgs:
+    """Write labels.npz (the run contract) from a human run's answer database."""
+
+    run_dir: Annotated[str, tyro.conf.Positional, _named("RUN_DIR")]
+    """A human run's directory."""
+
+
+def cmd_label_export(args: LabelExportArgs) -> int:
     from clarify.label_app import export
 
     print(f"wrote {export(args.run_dir)}")
     return 0
 
 
-def cmd_label_train(args: argparse.Namespace) -> int:
+@dataclass
+class LabelTrainArgs:
+    """Train and evaluate the policy of a fully labelled human run."""
+
+    run_dir: Annotated[str, tyro.conf.Positional, _named("RUN_DIR")]
+    """A human run's directory."""
+
+
+def cmd_label_train(args: LabelTrainArgs) -> int:
     from clarify.label_app import train_policy
     from clarify.report import format_summary
 
@@ -353,26 +539,119 @@ def cmd_label_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_label_calibrate(args: argparse.Namespace) -> int:
+@dataclass
+class LabelCalibrateArgs:
+    """Fit the scripted teacher's skip rate to a person's answers."""
+
+    task: Annotated[str, _named("TASK")]
+    """The task."""
+    dataset: Annotated[str, _named("FILE")]
+    """The dataset .h5 file."""
+    out: Annotated[str, _named("DIR")]
+    """Folder for calibration-<labeler>.json and the figure."""
+    segment_length: Annotated[int, _named("H")] = 50
+    """Steps per segment."""
+    pairs_per_rd: Annotated[int, _named("N")] = 20
+    """Pairs per return difference."""
+    seed: Annotated[int, _named("S")] = 0
+    """Seed of the pair draw."""
+    server: Annotated[ServerOptions, tyro.conf.arg(name="")] = field(default_factory=ServerOptions)
+
+
+def cmd_label_calibrate(args: LabelCalibrateArgs) -> int:
     from clarify.label_app import calibrate
 
     calibrate(
         args.task,
         args.dataset,
         args.out,
-        host=args.host,
-        port=args.port,
-        token=args.token,
+        host=args.server.host,
+        port=args.server.port,
+        token=args.server.token,
         segment_length=args.segment_length,
         pairs_per_rd=args.pairs_per_rd,
         seed=args.seed,
-        video_size=args.video_size,
+        video_size=args.server.video_size,
     )
     return 0
 
 
+LabelCommand = Union[
+    Annotated[LabelServeArgs, tyro.conf.subcommand("serve")],
+    Annotated[LabelExportArgs, tyro.conf.subcommand("export")],
+    Annotated[LabelTrainArgs, tyro.conf.subcommand("train")],
+    Annotated[LabelCalibrateArgs, tyro.conf.subcommand("calibrate")],
+]
+
+
+@dataclass
+class LabelArgs:
+    """Real human feedback: the labelling web app, export, calibration."""
+
+    command: Annotated[LabelCommand, tyro.conf.arg(name="")]
+
+
 # -- sweep and report -------------------------------------------------------------------------
-def cmd_sweep(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class SweepArgs:
+    """A grid of runs: tasks x methods x seeds x skip rates x settings, local or Ray. Re-running the same
+    command resumes it."""
+
+    out: Annotated[str, _named("SWEEP_DIR")]
+    """Sweep directory (re-run the same command to resume)."""
+    tasks: Annotated[str | None, _named("T1,T2", "(required without --preset)")] = None
+    """Comma-separated tasks."""
+    methods: Annotated[str | None, _named("M1,M2", "(required without --preset)")] = None
+    """Comma-separated methods."""
+    seeds: Annotated[str | None, _named("S1,S2|LOW-HIGH", "(required without --preset)")] = None
+    """Comma-separated seeds, or a range such as 0-5."""
+    skip_rates: Annotated[str | None, _named("EPS1,EPS2", "(required without --preset)")] = None
+    """Comma-separated teacher skip rates epsilon."""
+    feedback: Annotated[str | None, _named("N1,N2", "(default: the paper's per task)")] = None
+    """Comma-separated budgets N_total."""
+    profile: Annotated[str | None, _named("P1,P2", "(default: paper)")] = None
+    """Profile(s) of every run, comma-separated."""
+    # The same dotted names and value types as `clarify train --section.name VALUE`, several values an axis.
+    set: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, _named("SECTION.NAME=V1[,V2...]")] = ()
+    """A setting for every run, or an axis with several values."""
+    preset: Annotated[Literal["table1", "table2", "table3", "ablations"] | None, _named(None, "")] = None
+    """The paper's grid for that table; the options above replace its axes."""
+    source: Annotated[Literal["auto", ScriptedSource, "sac"] | None, _named(None, "(default: auto)")] = None
+    """Dataset source (auto: scripted for Metaworld, sac for DMControl; coherent: docs/datasets.md)."""
+    quality: Annotated[float | None, _named("Q", "(default: the paper's per task)")] = None
+    """Dataset quality."""
+    episodes: Annotated[int | None, _named("N", "(default: the quality's full size)")] = None
+    """Episodes per scripted dataset."""
+    steps: Annotated[int | None, _named("N", "(default: quality x 100,000)")] = None
+    """Transitions per SAC run for SAC datasets."""
+    data_seed: Annotated[int | None, _named("S", "(default: 0; one dataset per task)")] = None
+    """Seed of the datasets."""
+    backend: Literal["local", "ray"] = "local"
+    """Where cells run."""
+    workers: Annotated[int | None, _named("N", "(default: one per core)")] = None
+    """Cells at the same time."""
+    ray_address: Annotated[str | None, _named("ADDR", "(default: start a local one)")] = None
+    """Join this Ray cluster."""
+    ray_temp_dir: Annotated[str | None, _named("DIR", "(default: Ray's)")] = None
+    """Temp dir of a local Ray instance."""
+    cpus_per_cell: Annotated[float, _named("N")] = 1.0
+    """CPUs a Ray cell asks for."""
+    gpus_per_cell: Annotated[float, _named("N")] = 1.0
+    """GPUs a Ray cell on cuda asks for; a fraction shares a GPU."""
+    extend: bool = False
+    """Add this grid's cells to the sweep in --out (its cells keep their directories; finished ones do not re-run)."""
+    dry_run: bool = False
+    """List the cells after every check a real run makes (--out's sweep included) and exit; nothing is written."""
+
+
+def _set_option(text: str) -> str:
+    """``--set`` spells a setting's name as ``train`` does: ``-`` and ``_`` are one (``iql.num-updates=...``)."""
+    name, equals, values = text.partition("=")
+    return name.replace("-", "_") + equals + values
+
+
+def cmd_sweep(args: SweepArgs) -> int:
     from clarify.sweep import build_grid, check_sweep_dir, run_sweep
 
     grid = build_grid(
@@ -382,7 +661,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         skip_rates=args.skip_rates,
         feedback=args.feedback,
         profile=args.profile,
-        sets=args.set,
+        sets=[_set_option(text) for text in args.set],
         preset=args.preset,
         source=args.source,
         quality=args.quality,
@@ -411,7 +690,20 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if result.failed else 0
 
 
-def cmd_report(args: argparse.Namespace) -> int:
+@tyro.conf.configure(tyro.conf.DisallowNone)  # None: not given
+@dataclass
+class ReportArgs:
+    """The paper's tables (Markdown, CSV) and figures from a sweep or run directories."""
+
+    sweep_dir: Annotated[str, tyro.conf.Positional, _named("DIR")]
+    """A sweep directory or any folder holding run directories."""
+    paper: bool = False
+    """Show the paper's numbers beside each cell."""
+    out: Annotated[str | None, _named("DIR", "(default: DIR/report)")] = None
+    """Output folder."""
+
+
+def cmd_report(args: ReportArgs) -> int:
     from clarify.report import write_report
 
     report = write_report(args.sweep_dir, out=args.out, paper=args.paper)
@@ -423,225 +715,170 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- parser ------------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    from clarify.tasks import task_names
+# -- the front door ----------------------------------------------------------------------------
+HANDLERS: dict[type, Callable[[Any], int]] = {
+    TasksArgs: cmd_tasks,
+    DataGenerateArgs: cmd_data_generate,
+    DataImportLireArgs: cmd_data_import_lire,
+    DataInfoArgs: cmd_data_info,
+    DataProbeArgs: cmd_data_probe,
+    DataRenderArgs: cmd_data_render,
+    TrainArgs: cmd_train,
+    PlotArgs: cmd_plot,
+    DemoArgs: cmd_demo,
+    LabelServeArgs: cmd_label_serve,
+    LabelExportArgs: cmd_label_export,
+    LabelTrainArgs: cmd_label_train,
+    LabelCalibrateArgs: cmd_label_calibrate,
+    SweepArgs: cmd_sweep,
+    ReportArgs: cmd_report,
+}
+"""The function that runs each command's parsed options."""
 
-    parser = argparse.ArgumentParser(
-        prog="clarify",
-        description="Offline preference-based RL with ambiguous feedback (CLARIFY, ICML 2025) and its baselines.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+DESCRIPTION = "Offline preference-based RL with ambiguous feedback (CLARIFY, ICML 2025) and its baselines."
 
-    p = sub.add_parser("tasks", help="list the tasks, their dims and the paper's dataset quality and budget")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_tasks)
 
-    data = sub.add_parser("data", help="generate, import and inspect offline datasets")
-    dsub = data.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
-    p = dsub.add_parser(
-        "generate",
-        help="generate an offline dataset (HDF5): a noisy scripted expert, or SAC's replay buffer (LiRE's recipe)",
-    )
-    p.add_argument("task", help=f"one of: {', '.join(task_names())}")
-    p.add_argument(
-        "--source",
-        choices=[*SCRIPTED_SOURCES, "sac"],
-        default="scripted",
-        help="data source (default: scripted): scripted = the expert spoiled by zero-mean noise; coherent = the "
-        "unskilled agent acting on a wrong belief of where the objects are (docs/datasets.md); sac = SAC's buffer",
-    )
-    p.add_argument(
-        "--quality", type=float, default=None, help="LiRE-style quality q (default: the paper's for the task)"
-    )
-    p.add_argument(
-        "--episodes",
-        type=int,
-        default=None,
-        help="scripted: draw N episodes with the same mix instead of the full size",
-    )
-    p.add_argument(
-        "--steps",
-        type=int,
-        default=None,
-        help="sac: env steps per SAC seed instead of quality x 100,000 (e.g. 20000 for a small run)",
-    )
-    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="sac: device of the SAC updates")
-    p.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
-    p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
-    p.add_argument("--out", required=True, help="output .h5 file")
-    p.add_argument("--json", action="store_true", help="print the dataset summary as one JSON object")
-    p.set_defaults(func=cmd_data_generate)
+def command_type(train_default: TrainArgs) -> Any:
+    """Every command as one tyro union of subcommands; ``train``'s defaults are its profile's."""
+    return Union[
+        Annotated[TasksArgs, tyro.conf.subcommand("tasks")],
+        Annotated[DataArgs, tyro.conf.subcommand("data")],
+        Annotated[
+            TrainArgs,
+            tyro.conf.subcommand(
+                "train",
+                default=train_default,
+                description="Run Algorithm 1 (label rounds, reward model, policy, evaluation) into a run directory.",
+            ),
+        ],
+        Annotated[PlotArgs, tyro.conf.subcommand("plot")],
+        Annotated[DemoArgs, tyro.conf.subcommand("demo")],
+        Annotated[LabelArgs, tyro.conf.subcommand("label")],
+        Annotated[SweepArgs, tyro.conf.subcommand("sweep")],
+        Annotated[ReportArgs, tyro.conf.subcommand("report")],
+    ]
 
-    p = dsub.add_parser("import-lire", help="convert LiRE's pickled SAC replay buffers into the project format")
-    p.add_argument("directory", help="folder holding saved_replay_buffer_1000000_seed{0,1,2}.pkl")
-    p.add_argument("--task", required=True, help="task the buffers belong to")
-    p.add_argument(
-        "--quality", type=float, default=None, help="keep quality x 100,000 steps per seed (default: paper's)"
+
+def _train_default(argv: list[str]) -> TrainArgs:
+    """``train``'s defaults: the paper's config with the --profile given in ``argv`` applied (so --help shows
+    the values a run would use); task, method, dataset and out have none."""
+    profile = _profile_in(argv) if argv[:1] == ["train"] else "paper"
+    if profile not in PROFILES:
+        raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
+    return TrainArgs(
+        dataset=tyro.MISSING,
+        out=tyro.MISSING,
+        profile=profile,  # type: ignore[arg-type]
+        config=dataclasses.replace(resolve(profile), task=tyro.MISSING, method=tyro.MISSING),  # type: ignore[arg-type]
     )
-    p.add_argument("--out", required=True, help="output .h5 file")
-    p.add_argument("--json", action="store_true", help="print the dataset summary as one JSON object")
-    p.set_defaults(func=cmd_data_import_lire)
 
-    p = dsub.add_parser("info", help="summarise a dataset file (validates it)")
-    p.add_argument("file")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_data_info)
 
-    p = dsub.add_parser(
-        "probe",
-        help="how much the file's reward matters: policy success with the true reward, a constant reward and "
-        "behaviour cloning (the dataset's headroom, docs/datasets.md)",
+_SELF_EXPLAINED = ("value error", "missing argument", "invalid choice")
+"""Box titles that the message under them already says."""
+
+
+def _error_parts(text: str) -> tuple[str, list[list[str]]]:
+    """The title of tyro's error box and its parts (the rows between its inner rules), the indentation
+    inside kept. Written to a UTF-8 stdout the box is drawn; otherwise the title is underlined with dashes
+    and the rows are indented by two spaces."""
+    lines = [line.rstrip() for line in text.splitlines()]
+    while lines and not lines[0].strip():
+        lines.pop(0)
+    if not lines:
+        return "invalid options", []
+    drawn = lines[0].lstrip().startswith("\u256d")
+    title = re.sub("[\u2500-\u257f]", " ", lines[0]).strip()
+    rows = [line.strip()[1:-1] if drawn else line for line in lines[1 if drawn else 2:]]
+    parts: list[list[str]] = [[]]
+    for row in rows:
+        row = row[1 if drawn else 2:].rstrip()
+        if row and not row.strip("\u2500-"):
+            parts.append([])
+        elif row:
+            parts[-1].append(row)
+    return title, [part for part in parts if part]
+
+
+def parse_error_line(text: str) -> str:
+    """tyro's error message as one line: the box's title and its first part, without the hints tyro adds
+    under it (similar options, the argument's help, where the full help is); the options a command misses,
+    or does not know, by name."""
+    title, parts = _error_parts(text)
+    message, *hints = parts or [[title]]
+    subcommands = [" ".join(hint) for hint in hints if hint[0].startswith("Available subcommands")]
+    unknown = [m.group(1) for row in message if (m := re.fullmatch(r"\s*(\S+) \(applied to .*\)", row))]
+    missing: dict[str, list[str]] = {}
+    for row in message:
+        if row.startswith("Missing from "):
+            missing[row.rstrip(":")] = []
+        elif missing and re.match(r"    \S", row):  # an option's name and metavar; its help is indented deeper
+            missing[list(missing)[-1]].append(row.split()[0])
+    if unknown:  # tyro >= 1.0.16 writes one token a row, each "(applied to clarify CMD)"
+        line = "Unrecognized options: " + ", ".join(unknown)
+    elif missing:
+        line = "; ".join(f"{where.removeprefix('Missing from ')} needs {', '.join(names)}"
+                         for where, names in missing.items())
+    else:
+        line = " ".join(row.strip() for row in message)
+        # tyro < 1.0.16 writes an option's names as a tuple: '('--skip_rate', '--teacher.skip_rate')'
+        line = re.sub(r"'\(((?:'[^']*',? ?)+)\)'", lambda m: "'" + "/".join(re.findall(r"'([^']*)'", m[1])) + "'", line)
+        if title.lower() not in _SELF_EXPLAINED and not line.lower().startswith(title.lower()):
+            line = f"{title}: {line}"
+    return one_line("; ".join([line, *(s[0].lower() + s[1:] for s in subcommands)]), limit=None)
+
+
+def _word_rule(info: tyro.constructors.PrimitiveTypeInfo) -> tyro.constructors.PrimitiveConstructorSpec | None:
+    """`train`'s settings read true/false and none/null in any case, as `sweep --set` and config.json do
+    (tyro alone reads True, False and None); the CLI's own flags (--json) stay flags."""
+    if tyro.conf.FlagConversionOff not in info.markers or info.type not in (bool, type(None)):
+        return None
+    words = {bool: ("true", "false"), type(None): ("none", "null")}[info.type]
+
+    def from_text(args: list[str]) -> bool | None:
+        if args[0].lower() not in words:
+            raise ValueError(f"expected {' or '.join(words)}, got {args[0]!r}")
+        return args[0].lower() == "true" if info.type is bool else None
+
+    return tyro.constructors.PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="{" + ",".join(words) + "}",
+        instance_from_str=from_text,
+        is_instance=lambda value: isinstance(value, info.type),
+        str_from_instance=lambda value: [str(value).lower()],
     )
-    p.add_argument("file", help="dataset file (.h5)")
-    p.add_argument(
-        "--profile", choices=list(PROFILES), default="long", help="run profile of each training (default: long)"
-    )
-    p.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
-    p.add_argument("--rows", default="true,zero,bc", help="which trainings: true, zero, bc (default: all three)")
-    p.add_argument("--workers", type=int, default=1, help="trainings run in parallel, one thread each (default: 1)")
-    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="device of the trainings")
-    p.add_argument("--out", default=None, help="directory of the probe's runs and probe.json (default: FILE.probe/)")
-    p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
-    p.set_defaults(func=cmd_data_probe)
 
-    p = dsub.add_parser("render", help="render a stored segment to a PNG strip or a video (MP4/GIF)")
-    p.add_argument("file")
-    p.add_argument("--start", type=int, required=True, help="first transition of the segment")
-    p.add_argument("--length", type=int, default=50, help="steps (default: 50)")
-    p.add_argument("--size", type=int, default=128, help="frame size in pixels (default: 128)")
-    p.add_argument("--tiles", type=int, default=8, help="frames in a PNG strip (default: 8)")
-    p.add_argument("--fps", type=int, default=33, help="video frame rate (default: 33, i.e. 1.5 s per 50 steps)")
-    p.add_argument("--out", required=True, help=".png, .mp4 or .gif")
-    p.set_defaults(func=cmd_data_render)
 
-    p = sub.add_parser(
-        "train",
-        add_help=False,
-        help="run Algorithm 1 (label rounds, reward model, policy, evaluation) into a run directory",
-    )
-    p.add_argument("train_args", nargs=argparse.REMAINDER, help="see clarify train --help")
-
-    p = sub.add_parser("plot", help="redraw a run directory's figures")
-    p.add_argument("run_dir")
-    p.set_defaults(func=cmd_plot)
-
-    p = sub.add_parser("demo", help="the embedded default end to end (or 'demo quad': the paper's intuitive example)")
-    p.add_argument("which", nargs="?", choices=["main", "quad"], default="main")
-    p.add_argument("--out", default=None, help="output folder (default: runs/demo or runs/quad-example)")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per method (default: 1)")
-    p.add_argument("--tasks", default="dial-turn", help="comma-separated tasks (default: dial-turn)")
-    p.add_argument("--methods", default="mr,oprl,clarify", help="comma-separated methods (default: mr,oprl,clarify)")
-    p.add_argument("--profile", default="fast", choices=list(PROFILES), help="profile of every run (default: fast)")
-    p.add_argument("--skip-rate", type=float, default=0.5, help="teacher skip rate epsilon (default: 0.5)")
-    p.add_argument("--workers", type=int, default=2, help="runs trained at the same time (default: 2)")
-    p.set_defaults(func=cmd_demo)
-
-    label = sub.add_parser("label", help="real human feedback: the labelling web app, export, calibration")
-    lsub = label.add_subparsers(dest="label_command", required=True, metavar="LABEL_COMMAND")
-
-    def add_server_options(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--host", default="127.0.0.1", help="bind address (default: 127.0.0.1; others need --token)")
-        q.add_argument("--port", type=int, default=8000, help="port (default: 8000)")
-        q.add_argument("--token", default=None, help="secret every request must carry (required off localhost)")
-        q.add_argument("--video-size", type=int, default=256, help="video frame size in pixels (default: 256)")
-
-    q = lsub.add_parser("serve", help="start (or resume) a run whose teacher is a person, and serve its page")
-    q.add_argument("--run", required=True, help="run directory (new or existing)")
-    q.add_argument("--task", help="new runs: the task")
-    q.add_argument("--method", help="new runs: the method choosing the queries (e.g. clarify, oprl, mr)")
-    q.add_argument("--dataset", help="new runs: the dataset .h5 file")
-    # No defaults here: on an existing run an option given must equal the stored run's (None: not given).
-    q.add_argument("--profile", choices=list(PROFILES), help="new runs: profile (default: fast)")
-    q.add_argument("--feedback", type=int, help="new runs: labels in all (default: 100, the paper's)")
-    q.add_argument("--query-batch", type=int, help="new runs: labels per batch M (default: 20)")
-    q.add_argument("--seed", type=int, help="new runs: seed (default: 0)")
-    add_server_options(q)
-    q.set_defaults(func=cmd_label_serve)
-    q = lsub.add_parser("export", help="write labels.npz (the run contract) from a human run's answer database")
-    q.add_argument("run_dir")
-    q.set_defaults(func=cmd_label_export)
-    q = lsub.add_parser("train", help="train and evaluate the policy of a fully labelled human run")
-    q.add_argument("run_dir")
-    q.set_defaults(func=cmd_label_train)
-    q = lsub.add_parser("calibrate", help="fit the scripted teacher's skip rate to a person's answers")
-    q.add_argument("--task", required=True)
-    q.add_argument("--dataset", required=True)
-    q.add_argument("--out", required=True, help="folder for calibration-<labeler>.json and the figure")
-    q.add_argument("--segment-length", type=int, default=50, help="steps per segment (default: 50)")
-    q.add_argument("--pairs-per-rd", type=int, default=20, help="pairs per return difference (default: 20)")
-    q.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default: 0)")
-    add_server_options(q)
-    q.set_defaults(func=cmd_label_calibrate)
-
-    p = sub.add_parser("sweep", help="a grid of runs: tasks x methods x seeds x skip rates x settings, local or Ray")
-    p.add_argument("--tasks", help="comma-separated tasks")
-    p.add_argument("--methods", help="comma-separated methods")
-    p.add_argument("--seeds", help="comma-separated seeds, or a range such as 0-5")
-    p.add_argument("--skip-rates", help="comma-separated teacher skip rates epsilon")
-    p.add_argument("--feedback", help="comma-separated budgets N_total (default: the paper's per task)")
-    p.add_argument("--profile", help="profile(s) of every run, comma-separated (default: paper)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.NAME=V1[,V2...]",
-        help="a setting for every run, or an axis with several values (repeatable)",
-    )
-    p.add_argument(
-        "--preset",
-        choices=["table1", "table2", "table3", "ablations"],
-        help="the paper's grid for that table; the options above replace its axes",
-    )
-    p.add_argument(
-        "--source",
-        choices=["auto", *SCRIPTED_SOURCES, "sac"],
-        help="dataset source (auto: scripted for Metaworld, sac for DMControl; coherent: docs/datasets.md)",
-    )
-    p.add_argument("--quality", type=float, help="dataset quality (default: the paper's per task)")
-    p.add_argument("--episodes", type=int, help="episodes per scripted dataset (default: the quality's full size)")
-    p.add_argument("--steps", type=int, help="transitions per SAC run for SAC datasets (default: quality x 100,000)")
-    p.add_argument("--data-seed", type=int, help="seed of the datasets (default: 0; one dataset per task)")
-    p.add_argument("--backend", choices=["local", "ray"], default="local", help="where cells run (default: local)")
-    p.add_argument("--workers", type=int, help="cells at the same time (default: one per core)")
-    p.add_argument("--ray-address", help="join this Ray cluster (default: start a local one)")
-    p.add_argument("--ray-temp-dir", help="temp dir of a local Ray instance")
-    p.add_argument("--cpus-per-cell", type=float, default=1.0, help="CPUs a Ray cell asks for (default: 1)")
-    p.add_argument(
-        "--gpus-per-cell",
-        type=float,
-        default=1.0,
-        help="GPUs a Ray cell on cuda asks for; a fraction shares a GPU (default: 1)",
-    )
-    p.add_argument(
-        "--extend",
-        action="store_true",
-        help="add this grid's cells to the sweep already in --out (its cells keep their directories; "
-        "finished ones are not re-run)",
-    )
-    p.add_argument(
-        "--dry-run",
-        action="store_true",
-        help="list the cells after every check a real run makes (--out's sweep included) and exit; nothing is written",
-    )
-    p.add_argument("--out", required=True, help="sweep directory (re-run the same command to resume)")
-    p.set_defaults(func=cmd_sweep)
-
-    p = sub.add_parser("report", help="the paper's tables (Markdown, CSV) and figures from a sweep or run directories")
-    p.add_argument("sweep_dir", help="a sweep directory or any folder holding run directories")
-    p.add_argument("--paper", action="store_true", help="show the paper's numbers beside each cell")
-    p.add_argument("--out", help="output folder (default: SWEEP_DIR/report)")
-    p.set_defaults(func=cmd_report)
-    return parser
+REGISTRY = tyro.constructors.ConstructorRegistry()
+REGISTRY.primitive_rule(_word_rule)
 
 
 def parse(argv: list[str]) -> tuple[Callable[[Any], int], Any]:
-    """The command ``argv`` names and its parsed options, nothing run yet (a bad option raises
-    ClarifyError, or exits 2 with argparse's usage)."""
-    if argv[:1] == ["train"]:  # tyro parses every option of `train` (argparse would take its --help)
-        return cmd_train, parse_train(argv[1:])
-    args = build_parser().parse_args(argv)
-    return args.func, args
+    """The command ``argv`` names and its parsed options, nothing run yet. A bad option raises ClarifyError
+    with one line; --help prints the help and exits 0."""
+    errors = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(errors):
+            args = tyro.cli(
+                command_type(_train_default(argv)),
+                args=argv,
+                prog="clarify",
+                description=DESCRIPTION,
+                # Names as in config.json (`--iql.num_updates`); `-` and `_` are one when parsing.
+                use_underscores=True,
+                # A subcommand's options are written without its name (`--json`, not `--command.json`);
+                # a flag is a flag (`--json`, no `--no-json`).
+                config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.FlagCreatePairsOff),
+                registry=REGISTRY,
+            )
+    except SystemExit as exc:
+        if exc.code:
+            raise ClarifyError(parse_error_line(errors.getvalue())) from None
+        raise
+    while isinstance(args, (DataArgs, LabelArgs)):
+        args = args.command
+    if isinstance(args, TrainArgs):
+        args = dataclasses.replace(args, config=with_segment_length(args.config))
+    return HANDLERS[type(args)], args
 
 
 def main(argv: list[str] | None = None) -> int:

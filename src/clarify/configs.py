@@ -26,7 +26,8 @@ from clarify.errors import ClarifyError
 SEED_LIMIT = 2**32
 """Seeds are 32-bit unsigned integers (numpy's SeedSequence accepts more, but torch and the envs do not)."""
 
-SCRIPTED_SOURCES = ("scripted", "coherent")
+ScriptedSource = Literal["scripted", "coherent"]
+SCRIPTED_SOURCES: tuple[str, ...] = typing.get_args(ScriptedSource)
 """The Metaworld dataset sources of ``clarify.data.scripted`` (named here, torch- and env-free, for the CLI and
 sweeps): the expert spoiled by zero-mean noise, or by coherent failures (docs/datasets.md)."""
 
