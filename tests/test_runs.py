@@ -583,7 +583,8 @@ def test_config_diff_leaves():
 def test_a_setting_the_stored_config_predates_is_the_same_run_at_its_default(tmp_path):
     """A config.json written before a setting existed matches a payload holding that setting's default."""
     defaults = {"reward": {"lr": 3e-4, "activation": "relu"}, "oppo": {"pooling": "mean"}}
-    assert config_diff({"reward": {"lr": 3e-4, "activation": "relu"}}, {"reward": {"lr": 3e-4}}, defaults=defaults) == []
+    stored = {"reward": {"lr": 3e-4}}
+    assert config_diff({"reward": {"lr": 3e-4, "activation": "relu"}}, stored, defaults=defaults) == []
     # Not at its default, or no default known, or a key only the stored file has: a different run.
     assert config_diff({"reward": {"lr": 3e-4, "activation": "tanh"}}, {"reward": {"lr": 3e-4}},
                        defaults=defaults) == ["reward.activation"]

@@ -26,9 +26,11 @@ from clarify.errors import ClarifyError
 SEED_LIMIT = 2**32
 """Seeds are 32-bit unsigned integers (numpy's SeedSequence accepts more, but torch and the envs do not)."""
 
-SCRIPTED_SOURCES = ("scripted", "coherent", "subskill")
+ScriptedSource = Literal["scripted", "coherent", "subskill"]
+SCRIPTED_SOURCES: tuple[str, ...] = typing.get_args(ScriptedSource)
 """The Metaworld dataset sources of ``clarify.data.scripted`` (named here, torch- and env-free, for the CLI and
-sweeps): the expert spoiled by zero-mean noise, or by coherent failures (docs/datasets.md)."""
+sweeps): the expert spoiled by zero-mean noise, by coherent failures, or by those stopping after a sub-skill
+(docs/datasets.md)."""
 
 
 def _require(condition: bool, message: str) -> None:
