@@ -392,10 +392,10 @@ def test_the_switches_default_to_today_and_are_validated():
 
 
 def test_the_switches_reach_train_and_sweep(tmp_path, capsys):
-    from clarify.cli import main, parse_train
+    from clarify.cli import main, parse
 
-    args = parse_train(["--task", "dial-turn", "--method", "oppo", "--dataset", "d.h5", "--out", "r",
-                        "--oppo.pooling", "sum", "--oppo.encoder_norm", "post"])
+    _, args = parse(["train", "--task", "dial-turn", "--method", "oppo", "--dataset", "d.h5", "--out", "r",
+                     "--oppo.pooling", "sum", "--oppo.encoder_norm", "post"])
     assert (args.config.oppo.pooling, args.config.oppo.encoder_norm) == ("sum", "post")
     out = tmp_path / "sweep"
     argv = ["sweep", "--tasks", "dial-turn", "--methods", "oppo", "--seeds", "0", "--skip-rates", "0.5",

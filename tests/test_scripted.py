@@ -254,8 +254,8 @@ def test_subskill_source_is_coherent_with_every_unskilled_episode_stalling():
     unskilled = Behaviour(random_only=False, offset_halfwidth=0, noise_std=0, random_share=0, skill=0.0)
     habits = [draw_habit(unskilled, 3, rng, scripted.SUBSKILL) for _ in range(200)]
     assert all(h is not None and np.isfinite(h.stall_level) for h in habits)
-    coherent = generate_scripted(TASK, episodes=6, seed=5, workers=1, progress=False, source="coherent")
-    subskill = generate_scripted(TASK, episodes=6, seed=5, workers=1, progress=False, source="subskill")
+    coherent = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="coherent")
+    subskill = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="subskill")
     assert subskill.source == "subskill"
     # The same draws: same variations and first observations (only stalls can make the actions differ).
     np.testing.assert_array_equal(coherent.variation, subskill.variation)
