@@ -464,7 +464,10 @@ def _start_small_sweep(tmp_path: Path, until: Callable[[Path, dict[int, str]], b
                "--skip-rates", "0.5", "--profile", "smoke", "--episodes", "4", "--set", "iql.num_updates=1000000",
                "--workers", "1", "--out", str(out)]
     with open(tmp_path / "stdout", "w") as stdout, open(tmp_path / "stderr", "w") as stderr:
-        sweep = subprocess.Popen(command, env=child_env(), stdout=stdout, stderr=stderr, start_new_session=True)
+        # A terminal's shell starts a command with SIGINT at its default; a background job of a script (say,
+        # `make test &`) inherits it ignored, and Python then never raises KeyboardInterrupt. Start as a terminal does.
+        sweep = subprocess.Popen(command, env=child_env(), stdout=stdout, stderr=stderr, start_new_session=True,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 300
     children: dict[int, str] = {}
     while time.time() < deadline and sweep.poll() is None:
