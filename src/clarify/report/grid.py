@@ -11,7 +11,6 @@ sweep would give it, from the fields ``sweep.json`` documents for each cell.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from clarify.errors import ClarifyError
 
@@ -45,29 +44,14 @@ def read_error(run_root: Path) -> dict | None:
     return read_error_file(path) if path.is_file() else None
 
 
-def _nested(flat: dict[str, Any]) -> dict[str, Any]:
-    """``{"a.b": 1}`` -> ``{"a": {"b": 1}}``."""
-    out: dict[str, Any] = {}
-    for dotted, value in flat.items():
-        node = out
-        *sections, name = dotted.split(".")
-        for section in sections:
-            node = node.setdefault(section, {})
-        node[name] = value
-    return out
-
-
 def cell_config(cell: dict) -> dict | None:
     """The config a sweep cell resolves to (for a cell that has not written config.json): its profile, then its
     axes and its ``overrides`` (dotted settings); None for a cell this version cannot resolve."""
     from clarify.configs import as_dict, resolve
+    from clarify.sweep import cell_settings
 
     try:
-        flat = {"task": cell["task"], "method": cell["method"], "seed": cell["seed"],
-                "teacher.skip_rate": cell["skip_rate"], **cell["overrides"]}
-        if cell["feedback"] is not None:
-            flat["feedback"] = cell["feedback"]
-        config = as_dict(resolve(cell["profile"], _nested(flat)))
+        config = as_dict(resolve(cell["profile"], cell_settings(cell)))
     except (ClarifyError, KeyError, TypeError):
         return None
     config["profile"] = cell["profile"]
