@@ -101,6 +101,10 @@ CASES: dict[str, Case] = {
     "clarify data probe dial-turn.h5 --profile long --seeds 0 --out dial-turn.probe": Case(
         "parse", "three long-profile trainings (about 15 CPU-minutes); the synopsis case runs the command"
     ),
+    "clarify data probe dial-turn.h5 --profile long --seeds 0 --rows true,zero,bc,mr --out dial-turn.probe": Case(
+        "parse",
+        "four long-profile trainings, mr's with 1,000 labels (an hour of CPU); tests/test_probe.py checks the mr row",
+    ),
     "clarify data info FILE [--json]": Case(
         "run", "the small dataset", (SMALL_DATA,), expect=f'"episodes": {EPISODES}', slow=True
     ),

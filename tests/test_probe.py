@@ -13,7 +13,16 @@ from clarify.data import save_dataset
 from clarify.data.segments import SegmentIndex
 from clarify.feedback.teacher import ScriptedTeacher
 from clarify.methods import Ingredients, build_parts, get_method
-from clarify.probe import PROBE_FILE, PROBE_REWARDS, meets_regime, probe
+from clarify.probe import (
+    PROBE_FILE,
+    PROBE_REWARDS,
+    meets_regime,
+    mr_ratio_ok,
+    paper_mr_ratio,
+    probe,
+    row_config,
+    summarise,
+)
 from clarify.seeds import Seeds
 from conftest import synthetic_dataset
 
@@ -61,6 +70,48 @@ def test_regime(true, trivial, metric, expected):
     assert meets_regime(true, trivial, metric) is expected
 
 
+def test_the_mr_row_asks_the_task_budget_at_the_papers_skip_rate():
+    config = row_config("mr", "hammer", 3, "long", "cpu")  # the long profile's own feedback is 500
+    assert (config.method, config.seed, config.feedback, config.teacher.skip_rate) == ("mr", 3, 0, 0.5)
+    assert row_config("true", "hammer", 3, "long", "cpu").feedback == 500  # the other rows keep the profile's
+
+
+@pytest.mark.parametrize(
+    ("task", "ratio", "expected"),
+    [
+        ("hammer", 0.27, True),
+        ("dial-turn", 0.77, False),  # mr close to the true reward: the labels hardly matter
+        ("sweep-into", 0.5, True),
+        ("box-close", 0.2, False),  # the paper's MR is 0.003 of IQL-GT there
+        ("drawer-open", 0.60, True),  # near the paper's 0.51
+        ("drawer-open", 0.30, False),
+        ("handle-pull-side", 0.80, True),
+    ],
+)
+def test_mr_ratio(task, ratio, expected):
+    assert mr_ratio_ok(task, ratio) is expected
+
+
+def test_paper_mr_ratio_is_table1s_mr_over_iql_gt():
+    assert paper_mr_ratio("drawer-open") == pytest.approx(50.47 / 98.60)
+    assert paper_mr_ratio("no-such-task") is None
+
+
+def fake_result(row: str, score: float) -> dict:
+    return {"row": row, "seed": 0, "run_dir": f"/r/{row}", "score": score}
+
+
+def test_the_mr_row_joins_the_regime_verdict():
+    info = {"source": "subskill", "quality": 5.0, "episodes": 300, "episode_success_rate": 0.2}
+    trivial = [fake_result("true", 80.0), fake_result("zero", 10.0), fake_result("bc", 12.0)]
+    without = summarise(trivial, "hammer", "success_rate", "long", info, "f.h5")
+    assert without["regime"] is True and "mr_ratio" not in without
+    low = summarise([*trivial, fake_result("mr", 20.0)], "hammer", "success_rate", "long", info, "f.h5")
+    assert (low["mr_ratio"], low["mr_ratio_ok"], low["regime"]) == (0.25, True, True)
+    high = summarise([*trivial, fake_result("mr", 60.0)], "hammer", "success_rate", "long", info, "f.h5")
+    assert (high["mr_ratio"], high["mr_ratio_ok"], high["regime"]) == (0.75, False, False)
+
+
 def test_probe_trains_each_row_and_writes_its_figures(dataset_file, tmp_path):
     out = tmp_path / "probe"
     seen = []
@@ -84,7 +135,8 @@ def test_probe_trains_each_row_and_writes_its_figures(dataset_file, tmp_path):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--rows", "true,bogus"], "probe rows must be among true, zero, bc, got true,bogus"),
+        (["--rows", "true,bogus"], "probe rows must be distinct, among true, zero, bc, mr, got true,bogus"),
+        (["--rows", "true,true"], "probe rows must be distinct, among true, zero, bc, mr, got true,true"),
         (["--seeds", "0,x"], "--seeds takes comma-separated integers, got '0,x'"),
         (["--seeds", "1,1"], "probe seeds must be distinct"),
         (["--seeds", "-1"], "seed"),

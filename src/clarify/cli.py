@@ -224,7 +224,7 @@ class DataProbeArgs:
     seeds: Annotated[str, _named("S1,S2")] = "0"
     """Comma-separated seeds."""
     rows: Annotated[str, _named("ROWS")] = "true,zero,bc"
-    """Which trainings, comma-separated: true, zero, bc."""
+    """Which trainings, comma-separated: true, zero, bc, and mr (labels at the task's budget, eps 0.5)."""
     workers: Annotated[int, _named("N")] = 1
     """Trainings run in parallel, one thread each."""
     device: Device = "cpu"
