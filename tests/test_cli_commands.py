@@ -103,7 +103,8 @@ def test_every_command_is_covered():
         (["demo", "--profile", "huge"],
          "invalid choice 'huge' for argument '--profile'. Expected one of ('paper', 'fast', 'long', 'smoke')."),
         (["data", "generate", "dial-turn", "--out", "f.h5", "--source", "lire"],
-         "invalid choice 'lire' for argument '--source'. Expected one of ('scripted', 'coherent', 'subskill', 'sac')."),
+         "invalid choice 'lire' for argument '--source'. "
+         "Expected one of ('scripted', 'coherent', 'subskill', 'wrong-goal', 'sac')."),
         (["label", "serve", "--run", "r", "--port", "x"],
          "Error parsing --port: invalid literal for int() with base 10: 'x'"),
         (["data", "probe", "f.h5", "--workers", "two"],

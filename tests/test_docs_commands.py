@@ -68,12 +68,12 @@ def readme_table_rows() -> tuple[str, ...]:
 CASES: dict[str, Case] = {
     # -- README: Commands --------------------------------------------------------------------------
     "clarify tasks [--json]": Case("run", "instant", expect='"name": "dial-turn"'),
-    "clarify data generate TASK --source scripted|coherent|subskill [--quality Q] [--episodes N] [--seed S] "
+    "clarify data generate TASK --source scripted|coherent|subskill|wrong-goal [--quality Q] [--episodes N] [--seed S] "
     "--out FILE": Case(
         "run",
         f"{EPISODES} episodes instead of the full size (300 a quality unit), at quality 1.0; the newer source",
-        (("TASK", "dial-turn"), ("scripted|coherent|subskill", "subskill"), ("Q", "1.0"), ("N", str(EPISODES)),
-         ("S", "1"), ("FILE", "synopsis.h5")),
+        (("TASK", "dial-turn"), ("scripted|coherent|subskill|wrong-goal", "subskill"), ("Q", "1.0"),
+         ("N", str(EPISODES)), ("S", "1"), ("FILE", "synopsis.h5")),
         expect=f"transitions   3,000 in {EPISODES} episodes",
         slow=True,
     ),

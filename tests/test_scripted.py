@@ -262,6 +262,28 @@ def test_subskill_source_is_coherent_with_every_unskilled_episode_stalling():
     np.testing.assert_array_equal(coherent.observations[::500], subskill.observations[::500])
 
 
+def test_wrong_goal_moves_only_a_goal_that_no_variation_moves():
+    from clarify.data import scripted
+
+    assert scripted.WRONG_GOAL == dataclasses.replace(scripted.SUBSKILL, fixed_goal_shift=(-0.15, 0.0, 0.0))
+    firsts = np.zeros((4, 39))
+    firsts[:, 4:7] = np.arange(12).reshape(4, 3)  # objects vary
+    firsts[:, 36:39] = [0.0, 0.84, 0.02]  # one goal for every variation (sweep-into's)
+    moved = scripted.decoy_positions(firsts, scripted.WRONG_GOAL)
+    np.testing.assert_allclose(moved[:, 36:39], [[-0.15, 0.84, 0.02]] * 4)
+    np.testing.assert_array_equal(moved[:, :36], firsts[:, :36])  # objects and the rest as they were
+    np.testing.assert_array_equal(scripted.decoy_positions(firsts, scripted.SUBSKILL), firsts)  # no shift
+    firsts[1, 36] = 0.1  # a goal that varies (dial-turn's) is every variation's own
+    np.testing.assert_array_equal(scripted.decoy_positions(firsts, scripted.WRONG_GOAL), firsts)
+
+
+def test_wrong_goal_equals_subskill_where_the_goal_varies():
+    subskill = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="subskill")
+    wrong_goal = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="wrong-goal")
+    assert wrong_goal.source == "wrong-goal"
+    assert_same_arrays(subskill, wrong_goal)  # dial-turn's goal moves with the dial: nothing to displace
+
+
 def test_an_unskilled_subskill_episode_stops_at_its_plateau(monkeypatch):
     """Against a schedule that never stalls, the episode is the same until its reward first reaches a
     plateau level in [1, 6], and holds still after (SUBSKILL.stall_low/high x Metaworld's max reward 10)."""
@@ -286,5 +308,6 @@ def test_an_unskilled_subskill_episode_stops_at_its_plateau(monkeypatch):
 
 
 def test_unknown_source_is_refused():
-    with pytest.raises(ClarifyError, match="source must be one of scripted, coherent, subskill, got 'noisy'"):
+    message = "source must be one of scripted, coherent, subskill, wrong-goal, got 'noisy'"
+    with pytest.raises(ClarifyError, match=message):
         generate_scripted(TASK, episodes=1, seed=0, workers=1, progress=False, source="noisy")

@@ -108,7 +108,8 @@ class DataGenerateArgs:
     """Output .h5 file."""
     source: Literal[ScriptedSource, "sac"] = "scripted"
     """scripted: the expert spoiled by zero-mean noise; coherent: acting on a wrong belief; subskill: coherent, every
-    failure stopping after a sub-skill (docs/datasets.md); sac: LiRE's SAC replay buffers."""
+    failure stopping after a sub-skill; wrong-goal: subskill aiming beside a fixed goal (docs/datasets.md); sac:
+    LiRE's SAC replay buffers."""
     quality: Annotated[float | None, _named("Q", "(default: the paper's for the task)")] = None
     """LiRE-style quality q."""
     episodes: Annotated[int | None, _named("N", "(default: the quality's full size)")] = None
@@ -619,7 +620,8 @@ class SweepArgs:
     preset: Annotated[Literal["table1", "table2", "table3", "ablations"] | None, _named(None, "")] = None
     """The paper's grid for that table; the options above replace its axes."""
     source: Annotated[Literal["auto", ScriptedSource, "sac"] | None, _named(None, "(default: auto)")] = None
-    """Dataset source (auto: scripted for Metaworld, sac for DMControl; coherent, subskill: docs/datasets.md)."""
+    """Dataset source (auto: scripted for Metaworld, sac for DMControl; coherent, subskill, wrong-goal:
+    docs/datasets.md)."""
     quality: Annotated[float | None, _named("Q", "(default: the paper's per task)")] = None
     """Dataset quality."""
     episodes: Annotated[int | None, _named("N", "(default: the quality's full size)")] = None

@@ -26,7 +26,7 @@ from clarify.errors import ClarifyError
 SEED_LIMIT = 2**32
 """Seeds are 32-bit unsigned integers (numpy's SeedSequence accepts more, but torch and the envs do not)."""
 
-ScriptedSource = Literal["scripted", "coherent", "subskill"]
+ScriptedSource = Literal["scripted", "coherent", "subskill", "wrong-goal"]
 SCRIPTED_SOURCES: tuple[str, ...] = typing.get_args(ScriptedSource)
 """The Metaworld dataset sources of ``clarify.data.scripted`` (named here, torch- and env-free, for the CLI and
 sweeps): the expert spoiled by zero-mean noise, by coherent failures, or by those stopping after a sub-skill

@@ -1,9 +1,10 @@
 """Metaworld datasets from the scripted expert, shaped like the replay buffer of a learning SAC agent.
 
-Three sources share this module (``SCRIPTED_SOURCES``): ``scripted`` spoils the expert with zero-mean
-noise, ``coherent`` gives the unskilled agent coherent bad behaviour (below), and ``subskill`` makes
-every unskilled episode also stop after a sub-skill (below); all follow the same learning curve over
-the same notional runs.
+Four sources share this module (``SCRIPTED_SOURCES``): ``scripted`` spoils the expert with zero-mean
+noise, ``coherent`` gives the unskilled agent coherent bad behaviour (below), ``subskill`` makes
+every unskilled episode also stop after a sub-skill (below), and ``wrong-goal`` is ``subskill`` whose
+unskilled agent also aims at a displaced goal where no variation moves the goal (below); all follow
+the same learning curve over the same notional runs.
 
 LiRE's datasets (NOTES.md) are the first ``quality x 100,000`` steps of each of three 1M-step SAC
 runs, concatenated: 5,000 uniformly random warm-up steps, then an agent that gets better episode by
@@ -38,6 +39,14 @@ reward plateau (a sub-skill done: reached, grasped or pushed part-way, then stop
 them: in the states where the plateau lies, most of the data then holds still, so imitation stops
 there too, while the true reward still marks the transitions that go on. Its episodes draw the same
 numbers as ``coherent``'s, so the two files differ only where an unskilled episode stalls.
+
+The ``wrong-goal`` source is ``subskill`` where, on a task whose goal no variation moves, the decoy's
+goal is the true goal moved by a fixed offset (``CoherentSchedule.fixed_goal_shift``, 0.15 m along -x,
+chosen from the geometry before any run: 2.5 x the object's x spread, 3 x the 0.05 m success radius),
+so an unskilled episode pushes the object, coherently, towards a point beside the goal. The offset is
+one-sided on purpose: a zero-mean one would average back to the true goal under imitation. It draws
+no new numbers and changes only the goal the expert is shown, so where the goal varies (dial-turn) or
+the expert ignores it (hammer) its files equal ``subskill``'s.
 
 Episodes run from poor to good within each notional run, as in a replay buffer. ``quality`` sets
 how far into the run the dataset reaches, so a higher quality holds more skilled episodes.
@@ -114,6 +123,8 @@ class CoherentSchedule:
     stall_high: float = 0.6
     hold_noise_std: float = 0.3
     """Gaussian jitter of a stalled hand's motion (the gripper action is kept)."""
+    fixed_goal_shift: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Where no task variation moves the goal, the decoys' goal is the true one moved by this (m)."""
 
 
 POSITION_SLOTS = np.r_[4:7, 11:14, 36:39]
@@ -135,6 +146,11 @@ SCHEDULE = Schedule()
 COHERENT = CoherentSchedule()
 SUBSKILL = CoherentSchedule(stall_share=1.0)
 """The ``subskill`` source: every unskilled episode stops at its reward plateau."""
+WRONG_GOAL = CoherentSchedule(stall_share=1.0, fixed_goal_shift=(-0.15, 0.0, 0.0))
+"""The ``wrong-goal`` source: ``subskill``, and a fixed goal displaced in the unskilled agent's belief."""
+SOURCE_SCHEDULES: dict[str, CoherentSchedule] = {"coherent": COHERENT, "subskill": SUBSKILL, "wrong-goal": WRONG_GOAL}
+GOAL_SLOTS = slice(36, 39)
+"""The goal's entries of a Metaworld v3 observation (the last three of ``POSITION_SLOTS``)."""
 METAWORLD_MAX_REWARD = 10.0
 
 
@@ -320,11 +336,21 @@ def _make_roller(task: str, seed: int, source: str):
 
     spec = get_task(task)
     env, expert = make_env(spec, seed), ENV_POLICY_MAP[spec.env_id]()  # type: ignore[abstract]
-    decoys = None
-    if source != "scripted":  # every variation's first observation: where its objects and goal are
-        decoys = np.stack([env.reset(options={"variation": v})[0] for v in range(N_VARIATIONS)]).astype(np.float64)
-    schedule = SUBSKILL if source == "subskill" else None
+    decoys, schedule = None, SOURCE_SCHEDULES.get(source)
+    if schedule is not None:  # every variation's first observation: where its objects and goal are
+        firsts = np.stack([env.reset(options={"variation": v})[0] for v in range(N_VARIATIONS)])
+        decoys = decoy_positions(firsts, schedule)
     return lambda plan: rollout_episode(env, expert, spec, plan, seed, decoys, schedule)
+
+
+def decoy_positions(first_observations: np.ndarray, schedule: CoherentSchedule) -> np.ndarray:
+    """The decoys an unskilled episode may believe: each variation's first observation, with the goal
+    moved by ``schedule.fixed_goal_shift`` where every variation has the same goal."""
+    decoys = first_observations.astype(np.float64)
+    goals = decoys[:, GOAL_SLOTS]
+    if np.all(goals == goals[0]):
+        decoys[:, GOAL_SLOTS] += np.asarray(schedule.fixed_goal_shift)
+    return decoys
 
 
 _worker_roller = None
