@@ -149,7 +149,7 @@ class _Workspace:
         self.last_relu = self.last[:, :H]
         self.last_trained_t = self.last[trained].transpose(1, 2)
         self.grad_last_relu, self.grad_h_relu = self.grad_last[:, :H], self.grad_h[:, :H]
-        self.grad_z_flat = self.grad_z.view(-1, B)
+        self.grad_z_parts_flat = [self.grad_z[part].view(-1, B) for _, part in plan.trained_parts]
 
 
 class ManualPass:
@@ -159,9 +159,11 @@ class ManualPass:
     on two inputs (IQL's value network on s and on s'). Consecutive slots form *input groups*
     (``group_sizes``) that read one first-layer input each; a group's slots must evaluate
     consecutive stacks, so its first layer is one matmul. Only the ``trained`` slots (consecutive,
-    in one input group, each evaluating a different stack) are differentiated: ``backward`` writes
-    the weight gradients of their stacks (bias columns included) into ``grads`` (tensors shaped like
-    ``mlp.layers``) and leaves the other stacks' gradients alone.
+    evaluating consecutive stacks) are differentiated: ``backward`` writes the weight gradients of
+    their stacks (bias columns included) into ``grads`` (tensors shaped like ``mlp.layers``) and
+    leaves the other stacks' gradients alone. The trained slots may span several input groups
+    (``clarify.policy.iql_seeds``: every seed's networks on its own batch); their first-layer
+    gradient is then one matmul per group.
 
     Every hidden layer has the same width. Hidden layers run in ``matmul_dtype`` (bf16 with fp32
     accumulation, say); the output layer, its input and the gradients written to ``grads`` stay in
@@ -186,7 +188,6 @@ class ManualPass:
         slot_stacks = list(slot_stacks)
         bounds = [0, *itertools.accumulate(group_sizes)]
         self.groups = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        group_of_trained = [i for i, g in enumerate(self.groups) if g.start <= trained.start and trained.stop <= g.stop]
         trained_stacks = slot_stacks[trained]
         if (
             len(layers) < 2
@@ -194,18 +195,24 @@ class ManualPass:
             or bounds[-1] != len(slot_stacks)
             or not all(0 <= s < mlp.n_stacks for s in slot_stacks)
             or any(len(_runs(slot_stacks[g])) != 1 for g in self.groups)
-            or not group_of_trained
             or len(_runs(trained_stacks)) != 1
         ):
             raise ValueError(
                 f"ManualPass: needs >= 1 hidden layer of equal widths (dims {mlp.dims}), input groups "
-                f"{list(group_sizes)} of consecutive stacks for slots {slot_stacks}, trained slots {trained} in one"
+                f"{list(group_sizes)} of consecutive stacks for slots {slot_stacks}, trained slots {trained} "
+                "evaluating consecutive stacks"
             )
         self.full, self.device = layers[0].dtype, layers[0].device
         self.low = low = self.full if matmul_dtype is None else matmul_dtype
         self.n_slots, self.n_hidden = len(slot_stacks), len(layers) - 1
         self.width, self.out_dim = mlp.dims[1], mlp.dims[-1]
-        self.trained, self.n_trained, self.trained_group = trained, len(trained_stacks), group_of_trained[0]
+        self.trained, self.n_trained = trained, len(trained_stacks)
+        # (input group, its trained slots counted from trained.start) of each group holding trained slots
+        self.trained_parts = [
+            (i, slice(max(g.start, trained.start) - trained.start, min(g.stop, trained.stop) - trained.start))
+            for i, g in enumerate(self.groups)
+            if max(g.start, trained.start) < min(g.stop, trained.stop)
+        ]
         stacks = slice(trained_stacks[0], trained_stacks[-1] + 1)  # the trained slots' stacks
         L = self.n_hidden
 
@@ -231,9 +238,9 @@ class ManualPass:
         hidden_grads = [g[stacks] for g in grads[:L]]
         self._mm_grads = hidden_grads if low == self.full else [torch.empty_like(g, dtype=low) for g in hidden_grads]
         self._grad_copy = (hidden_grads, self._mm_grads)
-        self._first_grad_flat = self._mm_grads[0].view(-1, layers[0].shape[-1])
+        self._first_grads_flat = [self._mm_grads[0][part].view(-1, layers[0].shape[-1]) for _, part in self.trained_parts]
         self._workspace: _Workspace | None = None
-        self._input_trained: torch.Tensor | None = None
+        self._inputs: list[torch.Tensor] | None = None
 
     def _operand(self, layer: torch.Tensor, dtype: torch.dtype, slot_stacks: list[int] | None = None) -> torch.Tensor:
         """A buffer refreshed from ``layer`` at every forward: per stack, or per slot (``slot_stacks``)."""
@@ -257,8 +264,7 @@ class ManualPass:
             ws = self._workspace = _Workspace(self, B)
         if self._copy_dst:
             torch._foreach_copy_(self._copy_dst, self._copy_src)
-        inputs = [x.to(self.low) for x in inputs]
-        self._input_trained = inputs[self.trained_group]
+        inputs = self._inputs = [x.to(self.low) for x in inputs]
 
         for weight, x, out in zip(self._first_groups, inputs, ws.pre_groups):
             torch.mm(weight, x.t(), out=out)
@@ -276,7 +282,7 @@ class ManualPass:
         """Weight gradients of the trained stacks for d loss / d outputs of the trained slots
         (``grad_outputs`` [T, out, B], of the last ``forward``), written into ``grads``."""
         ws, L = self._workspace, self.n_hidden
-        assert ws is not None and self._input_trained is not None, "ManualPass.backward before forward"
+        assert ws is not None and self._inputs is not None, "ManualPass.backward before forward"
         torch.bmm(grad_outputs, ws.last_trained_t, out=self._grad_output)
         torch.bmm(self._output_trained_t, grad_outputs, out=ws.grad_last)
         grad_z = relu_backward(ws.grad_last_relu, ws.pre_trained, out=ws.grad_z)  # full in, matmul dtype out
@@ -285,6 +291,7 @@ class ManualPass:
             # The full transpose (bias column included) is a plain view; its last row is unused.
             torch.bmm(self._hidden_trained_t[i - 1], grad_z, out=ws.grad_h)
             grad_z = relu_backward(ws.grad_h_relu, ws.hidden_trained_relu[i - 1], out=ws.grad_z)
-        torch.mm(ws.grad_z_flat, self._input_trained, out=self._first_grad_flat)
+        for grad_z_flat, (group, _), out in zip(ws.grad_z_parts_flat, self.trained_parts, self._first_grads_flat):
+            torch.mm(grad_z_flat, self._inputs[group], out=out)
         if self.low != self.full:
             torch._foreach_copy_(*self._grad_copy)

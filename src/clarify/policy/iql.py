@@ -384,6 +384,71 @@ class ReferenceIQL:
 # ----------------------------------------------------------------------------------------------
 
 
+@torch.no_grad()
+def init_iql_structure(
+    params: dict[str, torch.Tensor],
+    layers: list[str],
+    obs_dim: int,
+    hidden_dim: int,
+    generator: torch.Generator | None,
+    device: torch.device,
+) -> None:
+    """From a six-stack StackedMLP's nn.Linear init (``params``, named as ``FastIQL.params``) to
+    CORL's networks: V and the actor read only s (zero action-column weights; the rest of their
+    first layer drawn again as nn.Linear(obs_dim, H) would, fan_in = obs_dim), the critic and value
+    heads have one output (row 0), the targets start as copies of the critics."""
+    D, p = obs_dim, params
+    obs_only = StackedMLP(2, [D, hidden_dim], generator=generator, device=device).layers[0]
+    p["w0"][VALUE : ACTOR + 1] = 0.0
+    p["w0"][VALUE : ACTOR + 1, :, :D] = obs_only[:, :, :D]
+    p["w0"][VALUE : ACTOR + 1, :, -1] = obs_only[:, :, -1]
+    p["heads"][: VALUE + 1, 1:] = 0.0
+    for k in layers:
+        p[k][Q1_TARGET : Q2_TARGET + 1] = p[k][Q1 : Q2 + 1]
+
+
+AdamView = tuple[str, int | slice]
+"""A parameter of ``FastIQL.params`` by name, and the networks (rows) of it an Adam group holds."""
+
+
+def adam_group_views(config: IQLConfig, layers: list[str]) -> list[tuple[list[AdamView], float]]:
+    """CORL's three Adam optimisers as (parameter views, lr) of one optimiser's groups: critic and
+    value share a group when their learning rates are equal; the actor's group is last (the cosine
+    schedule sets its lr) and holds ``log_std`` for a Gaussian actor."""
+    actor: list[AdamView] = [(k, ACTOR) for k in layers]
+    actor += [("log_std", slice(None))] if config.actor == "gaussian" else []
+    if config.critic_lr == config.value_lr:
+        groups = [([(k, slice(Q1, VALUE + 1)) for k in layers], config.critic_lr)]
+    else:
+        groups = [([(k, slice(Q1, Q2 + 1)) for k in layers], config.critic_lr), ([(k, VALUE) for k in layers], config.value_lr)]
+    return groups + [(actor, config.actor_lr)]
+
+
+def fused_adam(groups: list[dict], device: torch.device) -> torch.optim.Adam:
+    """``torch.optim.Adam(groups, fused=True)`` (the default where this device has no fused Adam),
+    its state started at zero here, outside inference mode, so that ``load_state_dict`` may copy
+    into it."""
+    try:
+        optimizer = torch.optim.Adam([dict(g) for g in groups], fused=True)
+        step_device = device  # the fused kernel reads its step count on the parameters' device
+    except RuntimeError:  # no fused Adam for this device (CPU before torch 2.4): the default
+        optimizer, step_device = torch.optim.Adam(groups), torch.device("cpu")
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            optimizer.state[param] = {
+                "step": torch.zeros((), dtype=torch.float32, device=step_device),
+                "exp_avg": torch.zeros_like(param, memory_format=torch.preserve_format),
+                "exp_avg_sq": torch.zeros_like(param, memory_format=torch.preserve_format),
+            }
+    return optimizer
+
+
+def cosine_actor_lr(config: IQLConfig, num_updates: int) -> float:
+    """The actor's learning rate after ``num_updates``: CosineAnnealingLR's closed form, eta_min = 0."""
+    progress = min(num_updates, config.num_updates) / max(config.num_updates, 1)
+    return config.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 class FastIQL:
     """ReferenceIQL's update on one ``StackedMLP`` of the six networks, what ``train_iql`` runs.
 
@@ -424,7 +489,7 @@ class FastIQL:
         self.params = {name: tensor.detach() for name, tensor in zip(names, tensors)}
         self.grads = {name: torch.zeros_like(tensor) for name, tensor in zip(names, tensors)}
         self._layers = names[: L + 1]
-        self._init_iql_structure(generator)
+        init_iql_structure(self.params, self._layers, D, H, generator, self.device)
         self._action_columns = self.grads["w0"][VALUE : ACTOR + 1, :, D : D + A]
         self._targets = [self.params[k][Q1_TARGET : Q2_TARGET + 1] for k in self._layers]  # Polyak: <- online critics
         self._sources = [self.params[k][Q1 : Q2 + 1] for k in self._layers]
@@ -447,59 +512,17 @@ class FastIQL:
         compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
         self._loss_gradients = _CompiledOrEager(gradients) if compile_losses else gradients
 
-    @torch.no_grad()
-    def _init_iql_structure(self, generator: torch.Generator | None) -> None:
-        """From the StackedMLP's nn.Linear init to CORL's networks: V and the actor read only s (zero
-        action-column weights; the rest of their first layer drawn again as nn.Linear(obs_dim, H)
-        would, fan_in = obs_dim), the critic and value heads have one output (row 0), the targets
-        start as copies of the critics and log std at 0."""
-        D, p = self.obs_dim, self.params
-        obs_only = StackedMLP(2, [D, self.config.hidden_dim], generator=generator, device=self.device).layers[0]
-        p["w0"][VALUE : ACTOR + 1] = 0.0
-        p["w0"][VALUE : ACTOR + 1, :, :D] = obs_only[:, :, :D]
-        p["w0"][VALUE : ACTOR + 1, :, -1] = obs_only[:, :, -1]
-        p["heads"][: VALUE + 1, 1:] = 0.0
-        for k in self._layers:
-            p[k][Q1_TARGET : Q2_TARGET + 1] = p[k][Q1 : Q2 + 1]
-
     def _make_optimizer(self) -> torch.optim.Adam:
-        """CORL's three Adam optimisers as parameter groups of one: critic and value share a group
-        when their learning rates are equal; the actor's group is last (the cosine schedule sets its
-        lr). A group holds views of the stacked parameters (its networks' rows), each ``.grad`` the
-        same view of ``self.grads``. Adam's state starts at zero here, outside inference mode, so
-        that ``load_state_dict`` may copy into it."""
-        View = tuple[str, int | slice]  # a parameter's name, and the networks of it in the group
-        cfg = self.config
-        actor: list[View] = [(k, ACTOR) for k in self._layers]
-        actor += [("log_std", slice(None))] if self.log_std is not None else []
-        group_views: list[tuple[list[View], float]]
-        if cfg.critic_lr == cfg.value_lr:
-            group_views = [([(k, slice(Q1, VALUE + 1)) for k in self._layers], cfg.critic_lr)]
-        else:
-            group_views = [
-                ([(k, slice(Q1, Q2 + 1)) for k in self._layers], cfg.critic_lr),
-                ([(k, VALUE) for k in self._layers], cfg.value_lr),
-            ]
-        group_views.append((actor, cfg.actor_lr))
+        """CORL's three Adam optimisers as parameter groups of one (``adam_group_views``), each
+        parameter a view of the stacked parameters (its networks' rows), each ``.grad`` the same
+        view of ``self.grads``."""
         groups = []
-        for views, lr in group_views:
+        for views, lr in adam_group_views(self.config, self._layers):
             params = [self.params[k][i] for k, i in views]
             for param, (k, i) in zip(params, views):
                 param.grad = self.grads[k][i]
             groups.append({"params": params, "lr": lr})
-        try:
-            optimizer = torch.optim.Adam([dict(g) for g in groups], fused=True)
-            step_device = self.device  # the fused kernel reads its step count on the parameters' device
-        except RuntimeError:  # no fused Adam for this device (CPU before torch 2.4): the default
-            optimizer, step_device = torch.optim.Adam(groups), torch.device("cpu")
-        for group in optimizer.param_groups:
-            for param in group["params"]:
-                optimizer.state[param] = {
-                    "step": torch.zeros((), dtype=torch.float32, device=step_device),
-                    "exp_avg": torch.zeros_like(param, memory_format=torch.preserve_format),
-                    "exp_avg_sq": torch.zeros_like(param, memory_format=torch.preserve_format),
-                }
-        return optimizer
+        return fused_adam(groups, self.device)
 
     def load_reference(self, reference: ReferenceIQL) -> None:
         """Copy the weights of a ``ReferenceIQL`` (for tests and learning-equivalence checks)."""
@@ -536,9 +559,8 @@ class FastIQL:
         self.optimizer.step()
         torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
         self.num_updates += 1
-        if cfg.actor_lr_schedule == "cosine":  # CosineAnnealingLR's closed form with eta_min = 0
-            progress = min(self.num_updates, cfg.num_updates) / max(cfg.num_updates, 1)
-            self._actor_group["lr"] = cfg.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+        if cfg.actor_lr_schedule == "cosine":
+            self._actor_group["lr"] = cosine_actor_lr(cfg, self.num_updates)
         return losses
 
     @torch.inference_mode()
@@ -770,17 +792,10 @@ def train_iql(
     """
     config = config or IQLConfig()
     device = torch.device(device)
-    obs, act, rew, next_obs, term = _validate(observations, actions, rewards, next_observations, terminals)
-    obs_dim, act_dim = obs.shape[1], act.shape[1]
-    if config.normalize_states:
-        mean, std = state_normalizer(obs, config.state_norm_eps)
-    else:
-        mean, std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
-    as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
-    obs_mean, obs_std = as_tensor(mean), as_tensor(std)
-    normalized = lambda o: (as_tensor(o) - obs_mean) / obs_std  # noqa: E731
-    states, next_states = normalized(obs), normalized(next_obs)
-    transitions = pack_transitions(states, as_tensor(act), as_tensor(rew), next_states, as_tensor(term))
+    transitions, obs_mean, obs_std = prepare_transitions(
+        observations, actions, rewards, next_observations, terminals, config, device
+    )
+    obs_dim, act_dim = len(obs_mean), np.shape(actions)[1]  # validated: 2-D
 
     learner = make_learner(obs_dim, act_dim, config, implementation=implementation, device=device, seed=seed)
     sampler = TransitionSampler(transitions, config.batch_size, torch.Generator(device=device).manual_seed(seed + 1))
@@ -841,6 +856,30 @@ def train_iql(
         matmul_dtype=str(getattr(learner, "matmul_dtype", torch.float32)).removeprefix("torch."),
         resumed_from=start,
     )
+
+
+def prepare_transitions(
+    observations: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_observations: np.ndarray,
+    terminals: np.ndarray,
+    config: IQLConfig,
+    device: torch.device,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The dataset validated, its states normalised (``config.normalize_states``) and packed
+    (``pack_transitions``) on ``device``; and the normalisation's mean and std."""
+    obs, act, rew, next_obs, term = _validate(observations, actions, rewards, next_observations, terminals)
+    obs_dim = obs.shape[1]
+    if config.normalize_states:
+        mean, std = state_normalizer(obs, config.state_norm_eps)
+    else:
+        mean, std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
+    as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+    obs_mean, obs_std = as_tensor(mean), as_tensor(std)
+    normalized = lambda o: (as_tensor(o) - obs_mean) / obs_std  # noqa: E731
+    states, next_states = normalized(obs), normalized(next_obs)
+    return pack_transitions(states, as_tensor(act), as_tensor(rew), next_states, as_tensor(term)), obs_mean, obs_std
 
 
 def _check_resumable(state: dict, identity: dict, num_updates: int) -> None:
