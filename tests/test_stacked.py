@@ -173,3 +173,23 @@ def test_manual_pass_refuses_layouts_it_cannot_run(slots, groups, trained):
     grads = [torch.zeros_like(p) for p in mlp.layers]
     with pytest.raises(ValueError, match="ManualPass"):
         ManualPass(mlp, grads, slot_stacks=slots, group_sizes=groups, trained=trained)
+
+
+def test_manual_pass_trains_slots_spanning_input_groups():
+    """Trained slots across input groups (as ``SeedsIQL`` has them: every seed's networks on its
+    own batch): each group's share of the first-layer gradient reads that group's input."""
+    slots, groups, trained = (0, 1, 2, 3, 2), (2, 2, 1), slice(1, 4)  # trained: stack 1 of group 0, 2-3 of group 1
+    mlp = StackedMLP(4, [6, 16, 16, 3], generator=torch.Generator().manual_seed(0))
+    grads = [torch.full_like(layer, float("nan")) for layer in mlp.layers]
+    manual = ManualPass(mlp, grads, slot_stacks=slots, group_sizes=groups, trained=trained)
+    g = torch.Generator().manual_seed(1)
+    inputs = [_with_ones(torch.randn(5, 6, generator=g)) for _ in groups]
+    grad_outputs = torch.randn(3, 3, 5, generator=g)
+    per_slot = torch.stack([inputs[0][:, :-1]] * 2 + [inputs[1][:, :-1]] * 2 + [inputs[2][:, :-1]])
+    outputs = mlp(per_slot, stacks=slots).transpose(1, 2)
+    (outputs[trained] * grad_outputs).sum().backward()
+    torch.testing.assert_close(manual.forward(inputs), outputs.detach())
+    manual.backward(grad_outputs)
+    for grad, layer in zip(grads, mlp.layers):
+        torch.testing.assert_close(grad[1:4], layer.grad[1:4])
+        assert grad[0].isnan().all()  # stack 0 is not trained

@@ -238,7 +238,8 @@ class ManualPass:
         hidden_grads = [g[stacks] for g in grads[:L]]
         self._mm_grads = hidden_grads if low == self.full else [torch.empty_like(g, dtype=low) for g in hidden_grads]
         self._grad_copy = (hidden_grads, self._mm_grads)
-        self._first_grads_flat = [self._mm_grads[0][part].view(-1, layers[0].shape[-1]) for _, part in self.trained_parts]
+        first_width = layers[0].shape[-1]
+        self._first_grads_flat = [self._mm_grads[0][part].view(-1, first_width) for _, part in self.trained_parts]
         self._workspace: _Workspace | None = None
         self._inputs: list[torch.Tensor] | None = None
 

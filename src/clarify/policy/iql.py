@@ -415,12 +415,14 @@ def adam_group_views(config: IQLConfig, layers: list[str]) -> list[tuple[list[Ad
     """CORL's three Adam optimisers as (parameter views, lr) of one optimiser's groups: critic and
     value share a group when their learning rates are equal; the actor's group is last (the cosine
     schedule sets its lr) and holds ``log_std`` for a Gaussian actor."""
-    actor: list[AdamView] = [(k, ACTOR) for k in layers]
-    actor += [("log_std", slice(None))] if config.actor == "gaussian" else []
+    def views(networks: int | slice) -> list[AdamView]:
+        return [(k, networks) for k in layers]
+
+    actor = views(ACTOR) + ([("log_std", slice(None))] if config.actor == "gaussian" else [])
     if config.critic_lr == config.value_lr:
-        groups = [([(k, slice(Q1, VALUE + 1)) for k in layers], config.critic_lr)]
+        groups = [(views(slice(Q1, VALUE + 1)), config.critic_lr)]
     else:
-        groups = [([(k, slice(Q1, Q2 + 1)) for k in layers], config.critic_lr), ([(k, VALUE) for k in layers], config.value_lr)]
+        groups = [(views(slice(Q1, Q2 + 1)), config.critic_lr), (views(VALUE), config.value_lr)]
     return groups + [(actor, config.actor_lr)]
 
 
