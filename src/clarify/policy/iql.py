@@ -208,14 +208,14 @@ def unpack_transitions(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple
     return batch[:, :width], batch[:, width : 2 * width], batch[:, 2 * width], batch[:, 2 * width + 1]
 
 
-def _cpu_copy(state: Any) -> Any:
+def cpu_copy(state: Any) -> Any:
     """``state`` with every tensor copied to the CPU (nested dicts / lists / tuples): a snapshot."""
     if isinstance(state, torch.Tensor):
         return state.detach().to("cpu", copy=True)
     if isinstance(state, dict):
-        return {key: _cpu_copy(value) for key, value in state.items()}
+        return {key: cpu_copy(value) for key, value in state.items()}
     if isinstance(state, (list, tuple)):
-        return type(state)(_cpu_copy(value) for value in state)
+        return type(state)(cpu_copy(value) for value in state)
     return state
 
 
@@ -370,7 +370,7 @@ class ReferenceIQL:
         """Networks, targets, optimisers and the learning-rate schedule (a CPU snapshot of plain tensors)."""
         state = {name: getattr(self, name).state_dict() for name in self._MODULES + self._OPTIMIZERS}
         state["actor_lr_schedule"] = None if self.actor_lr_schedule is None else self.actor_lr_schedule.state_dict()
-        return _cpu_copy(state)
+        return cpu_copy(state)
 
     def load_state_dict(self, state: dict) -> None:
         for name in self._MODULES + self._OPTIMIZERS:
@@ -512,7 +512,7 @@ class FastIQL:
         argnums = (0, 1) if self.log_std is not None else 0  # d / d outputs (and d / d log std)
         gradients = torch.func.grad_and_value(loss, argnums=argnums, has_aux=True)
         compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
-        self._loss_gradients = _CompiledOrEager(gradients) if compile_losses else gradients
+        self._loss_gradients = CompiledOrEager(gradients) if compile_losses else gradients
 
     def _make_optimizer(self) -> torch.optim.Adam:
         """CORL's three Adam optimisers as parameter groups of one (``adam_group_views``), each
@@ -547,7 +547,7 @@ class FastIQL:
     def compile_s(self) -> float:
         """Seconds the one-off ``torch.compile`` of the loss gradients took so far (0 when not compiled)."""
         compiled = self._loss_gradients
-        if not isinstance(compiled, _CompiledOrEager) or compiled.first_call_s is None:
+        if not isinstance(compiled, CompiledOrEager) or compiled.first_call_s is None:
             return 0.0
         return compiled.first_call_s
 
@@ -605,7 +605,7 @@ class FastIQL:
             for group in optimizer.param_groups
         ]
         adam = {"step": int(optimizer.state[first]["step"].item()), "groups": groups}
-        return _cpu_copy({"params": self.params, "optimizer": adam, "num_updates": self.num_updates})
+        return cpu_copy({"params": self.params, "optimizer": adam, "num_updates": self.num_updates})
 
     @torch.no_grad()
     def load_state_dict(self, state: dict) -> None:
@@ -622,7 +622,7 @@ class FastIQL:
         self.num_updates = int(state["num_updates"])
 
 
-class _CompiledOrEager:
+class CompiledOrEager:
     """``torch.compile(fn)``, falling back to ``fn`` with a warning if compilation fails (no C++
     compiler or Triton, an unsupported build)."""
 

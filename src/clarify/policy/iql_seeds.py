@@ -53,13 +53,13 @@ from clarify.policy.iql import (
     Q2_TARGET,
     TRAINED,
     VALUE,
+    CompiledOrEager,
     IQLPolicy,
     IQLResult,
     TransitionSampler,
-    _CompiledOrEager,
-    _cpu_copy,
     adam_group_views,
     cosine_actor_lr,
+    cpu_copy,
     fused_adam,
     init_iql_structure,
     prepare_transitions,
@@ -135,7 +135,7 @@ class SeedsIQL:
         gradients = torch.func.grad_and_value(loss, argnums=(0, 1) if gaussian else 0, has_aux=True)
         per_seed = torch.func.vmap(gradients, in_dims=(0, 0 if gaussian else None, 0, 0, 0))
         compile_losses = config.compile == "always" or (config.compile == "auto" and config.num_updates >= 10_000)
-        self._loss_gradients = _CompiledOrEager(per_seed) if compile_losses else per_seed
+        self._loss_gradients = CompiledOrEager(per_seed) if compile_losses else per_seed
 
     # -- layout ----------------------------------------------------------------------------------
 
@@ -193,7 +193,7 @@ class SeedsIQL:
     def compile_s(self) -> float:
         """Seconds of the one-off ``torch.compile`` of the loss gradients (0 when not compiled)."""
         compiled = self._loss_gradients
-        if not isinstance(compiled, _CompiledOrEager) or compiled.first_call_s is None:
+        if not isinstance(compiled, CompiledOrEager) or compiled.first_call_s is None:
             return 0.0
         return compiled.first_call_s
 
@@ -263,7 +263,7 @@ class SeedsIQL:
             for group, mine in zip(optimizer.param_groups, self._seed_groups[i])
         ]
         step = int(optimizer.state[self._seed_groups[i][0][0]]["step"].item())
-        return _cpu_copy({"params": params, "optimizer": {"step": step, "groups": groups},
+        return cpu_copy({"params": params, "optimizer": {"step": step, "groups": groups},
                           "num_updates": self.num_updates})
 
 
