@@ -44,6 +44,9 @@ Two implementations run the same update:
        with fp32 accumulation; master weights, output layers, losses, gradients handed to Adam and
        Adam stay fp32. ``float32`` (the paper profile's default) computes everything in fp32.
 
+``clarify.policy.iql_seeds.SeedsIQL`` runs ``FastIQL``'s update for several seeds of one dataset
+and config at once (their networks stacked too), each seed bit-identical to its run alone.
+
 The only differences from CORL are numerical: summation order, bf16 rounding in the hidden
 layers where it is enabled, and the actor's cosine learning-rate schedule in closed form.
 States are normalised by the dataset mean and std (eps 1e-3), as in CORL and the CLARIFY code.
