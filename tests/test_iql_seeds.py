@@ -1,6 +1,6 @@
 """IQL with seeds batched: every seed of a ``SeedsIQL`` / ``train_iql_seeds`` run is its ``FastIQL``
 / ``train_iql`` run alone, bit for bit (initial weights, losses, parameters, Adam's state, the
-policy, the curve), and a mixed-up seed is seen."""
+policy, the curve, the checkpoints and their resume), and a mixed-up seed is seen."""
 
 from __future__ import annotations
 
@@ -133,8 +133,62 @@ def test_mixed_up_seeds_are_refused():
     config = IQLConfig(hidden_dim=16, batch_size=32, num_updates=2, **_EXACT)
     with pytest.raises(ClarifyError, match=r"SeedsIQL needs at least one seed and distinct seeds, got \[1, 1\]"):
         SeedsIQL(OBS_DIM, ACT_DIM, config, [1, 1])
-    with pytest.raises(ClarifyError, match="train_iql_seeds: 1 evaluate callbacks for 3 seeds"):
+    with pytest.raises(ClarifyError, match="train_iql_seeds: 1 evaluate entries for 3 seeds"):
         train_iql_seeds(**_toy_dataset(), config=config, seeds=SEEDS, evaluate=[lambda act, step: 0.0])
+
+
+_RESUME_CONFIG = IQLConfig(hidden_dim=16, batch_size=32, num_updates=40, eval_every=10, log_every=7, **_EXACT)
+
+
+def _scorer(seed: int, probe: np.ndarray):
+    return lambda act, step: float(act(probe).sum()) + 1000 * seed
+
+
+def _seeds_run(data, **kwargs):
+    states: list[list[dict]] = [[] for _ in SEEDS]
+    results = train_iql_seeds(
+        **data, config=_RESUME_CONFIG, seeds=SEEDS, progress=False,
+        evaluate=[_scorer(seed, data["observations"][:8]) for seed in SEEDS],
+        on_checkpoint=[own.append for own in states], **kwargs,
+    )
+    return results, states
+
+
+def test_each_seeds_checkpoints_are_its_train_iql_checkpoints_and_resume_exactly(tmp_path):
+    """At every evaluation point each seed hands its ``on_checkpoint`` the ``clarify.iql.v1`` state
+    its ``train_iql`` run writes, bit for bit; resuming the seeds from their states halfway ends
+    where the uninterrupted run ends, and so does ``train_iql`` resumed from one seed's state."""
+    data = _toy_dataset()
+    full, states = _seeds_run(data)
+    for seed, own_states in zip(SEEDS, states):
+        alone: list[dict] = []
+        train_iql(**data, config=_RESUME_CONFIG, seed=seed, progress=False, on_checkpoint=alone.append,
+                  evaluate=_scorer(seed, data["observations"][:8]))
+        assert [state["step"] for state in own_states] == [10, 20, 30, 40]
+        _assert_same(own_states, alone, f"seed {seed} checkpoints")
+
+    torch.save([own[1] for own in states], tmp_path / "halfway.pt")
+    halfway = torch.load(tmp_path / "halfway.pt", weights_only=True)
+    resumed, resumed_states = _seeds_run(data, resume=halfway)
+    for seed, result, expected in zip(SEEDS, resumed, full):
+        assert result.resumed_from == 20 and result.curve == expected.curve and len(result.curve) == 4, seed
+        assert result.loss_history == expected.loss_history and result.losses == expected.losses, seed
+        _assert_same(result.policy.state_dict(), expected.policy.state_dict(), f"seed {seed} policy")
+    _assert_same([own[-1] for own in resumed_states], [own[-1] for own in states])
+
+    alone_resumed = train_iql(**data, config=_RESUME_CONFIG, seed=SEEDS[1], progress=False, resume=halfway[1],
+                              evaluate=_scorer(SEEDS[1], data["observations"][:8]))
+    assert alone_resumed.curve == full[1].curve
+    _assert_same(alone_resumed.policy.state_dict(), full[1].policy.state_dict())
+
+
+def test_resuming_refuses_states_of_other_seeds_or_steps():
+    data = _toy_dataset()
+    _, states = _seeds_run(data)
+    with pytest.raises(ClarifyError, match="IQL checkpoint is from another run: seed 0 != 3"):
+        _seeds_run(data, resume=[states[1][1], states[0][1], states[2][1]])
+    with pytest.raises(ClarifyError, match=r"the seeds' checkpoints are at different steps \[20, 30\]"):
+        _seeds_run(data, resume=[states[0][1], states[1][2], states[2][1]])
 
 
 @pytest.mark.slow

@@ -805,38 +805,18 @@ def train_iql(
     learner = make_learner(obs_dim, act_dim, config, implementation=implementation, device=device, seed=seed)
     sampler = TransitionSampler(transitions, config.batch_size, torch.Generator(device=device).manual_seed(seed + 1))
     policy = IQLPolicy(learner.actor_layers(), obs_mean, obs_std)
-    identity = {"format": CHECKPOINT_FORMAT, "implementation": implementation, "obs_dim": obs_dim, "act_dim": act_dim,
-                "seed": seed, "config": asdict(config)}
+    identity = checkpoint_identity(implementation, obs_dim, act_dim, seed, config)
 
     loop = LoopState(LOSS_NAMES)
     if resume is not None:
-        _check_resumable(resume, identity, config.num_updates)
+        check_resumable(resume, identity, config.num_updates)
         learner.load_state_dict(resume["learner"])
         sampler.generator.set_state(resume["sampler"])
-        loop = LoopState(
-            LOSS_NAMES,
-            step=int(resume["step"]),
-            curve=[(int(s), float(v)) for s, v in resume["curve"]],
-            loss_history=[(int(s), {k: float(v) for k, v in losses.items()}) for s, losses in resume["loss_history"]],
-            last_losses={k: float(v) for k, v in resume["last_losses"].items()},
-            loss_sum=resume["loss_sum"].to(device, copy=True),
-            loss_count=int(resume["loss_count"]),
-        )
+        loop = loop_state_of_checkpoint(resume, device)
     start = loop.step
 
     def checkpoint(loop: LoopState) -> dict:
-        assert loop.loss_sum is not None
-        return {
-            **identity,
-            "step": loop.step,
-            "learner": learner.state_dict(),
-            "sampler": sampler.generator.get_state(),
-            "curve": [[s, v] for s, v in loop.curve],
-            "loss_history": [[s, dict(losses)] for s, losses in loop.loss_history],
-            "last_losses": dict(loop.last_losses),
-            "loss_sum": loop.loss_sum.detach().to("cpu", copy=True),
-            "loss_count": loop.loss_count,
-        }
+        return iql_checkpoint(identity, loop, learner.state_dict(), sampler.generator.get_state())
 
     def evaluate_policy(step: int) -> float:
         assert evaluate is not None
@@ -887,7 +867,42 @@ def prepare_transitions(
     return pack_transitions(states, as_tensor(act), as_tensor(rew), next_states, as_tensor(term)), obs_mean, obs_std
 
 
-def _check_resumable(state: dict, identity: dict, num_updates: int) -> None:
+def checkpoint_identity(implementation: str, obs_dim: int, act_dim: int, seed: int, config: IQLConfig) -> dict:
+    """What a ``clarify.iql.v1`` checkpoint says about the run that wrote it (``check_resumable``)."""
+    return {"format": CHECKPOINT_FORMAT, "implementation": implementation, "obs_dim": obs_dim, "act_dim": act_dim,
+            "seed": seed, "config": asdict(config)}
+
+
+def iql_checkpoint(identity: dict, loop: LoopState, learner_state: dict, sampler_state: torch.Tensor) -> dict:
+    """A ``clarify.iql.v1`` checkpoint: the run's identity, the learner's and sampler's states, the loop's."""
+    assert loop.loss_sum is not None
+    return {
+        **identity,
+        "step": loop.step,
+        "learner": learner_state,
+        "sampler": sampler_state,
+        "curve": [[s, v] for s, v in loop.curve],
+        "loss_history": [[s, dict(losses)] for s, losses in loop.loss_history],
+        "last_losses": dict(loop.last_losses),
+        "loss_sum": loop.loss_sum.detach().to("cpu", copy=True),
+        "loss_count": loop.loss_count,
+    }
+
+
+def loop_state_of_checkpoint(state: dict, device: torch.device) -> LoopState:
+    """The loop of a ``clarify.iql.v1`` checkpoint, to continue it."""
+    return LoopState(
+        LOSS_NAMES,
+        step=int(state["step"]),
+        curve=[(int(s), float(v)) for s, v in state["curve"]],
+        loss_history=[(int(s), {k: float(v) for k, v in losses.items()}) for s, losses in state["loss_history"]],
+        last_losses={k: float(v) for k, v in state["last_losses"].items()},
+        loss_sum=state["loss_sum"].to(device, copy=True),
+        loss_count=int(state["loss_count"]),
+    )
+
+
+def check_resumable(state: dict, identity: dict, num_updates: int) -> None:
     """Refuse, in one line, a state that another run (data shape, config, seed, implementation) wrote."""
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ClarifyError(f"not an IQL checkpoint (expected format {CHECKPOINT_FORMAT!r})")

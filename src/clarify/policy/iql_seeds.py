@@ -58,10 +58,14 @@ from clarify.policy.iql import (
     IQLResult,
     TransitionSampler,
     adam_group_views,
+    check_resumable,
+    checkpoint_identity,
     cosine_actor_lr,
     cpu_copy,
     fused_adam,
     init_iql_structure,
+    iql_checkpoint,
+    loop_state_of_checkpoint,
     prepare_transitions,
     summed_iql_losses,
 )
@@ -266,6 +270,24 @@ class SeedsIQL:
         return cpu_copy({"params": params, "optimizer": {"step": step, "groups": groups},
                           "num_updates": self.num_updates})
 
+    @torch.no_grad()
+    def load_seed_state_dict(self, i: int, state: dict) -> None:
+        """Load a ``FastIQL.state_dict`` (``seed_state_dict``'s layout) into the i-th seed. The
+        learning rates and the update count are shared by all seeds: each seed's state sets them."""
+        for k in self._layers:
+            self._view(k, slice(0, Q2_TARGET + 1), i).copy_(state["params"][k][: Q2_TARGET + 1])
+            self._view(k, TRAINED, i).copy_(state["params"][k][TRAINED])
+        if "log_std" in self.params:
+            self.params["log_std"][i].copy_(state["params"]["log_std"])
+        adam, optimizer = state["optimizer"], self.optimizer
+        for group, mine, saved in zip(optimizer.param_groups, self._seed_groups[i], adam["groups"], strict=True):
+            group["lr"] = float(saved["lr"])
+            for param, exp_avg, exp_avg_sq in zip(mine, saved["exp_avgs"], saved["exp_avg_sqs"], strict=True):
+                optimizer.state[param]["exp_avg"].copy_(exp_avg)
+                optimizer.state[param]["exp_avg_sq"].copy_(exp_avg_sq)
+                optimizer.state[param]["step"].fill_(float(adam["step"]))
+        self.num_updates = int(state["num_updates"])
+
 
 def train_iql_seeds(
     observations: np.ndarray,
@@ -280,20 +302,26 @@ def train_iql_seeds(
     evaluate: Sequence[Callable[[Callable[[np.ndarray], np.ndarray], int], float]] | None = None,
     on_eval: Sequence[Callable[[int, float, dict[str, float]], None]] | None = None,
     progress: bool = True,
+    resume: Sequence[dict] | None = None,
+    on_checkpoint: Sequence[Callable[[dict], None]] | None = None,
 ) -> list[IQLResult]:
     """``train_iql(..., seed=s)`` for every seed of ``seeds`` at once (``SeedsIQL``): one
     ``IQLResult`` per seed, in order, each equal to its run alone (see the module docstring).
 
-    ``evaluate[i]`` and ``on_eval[i]`` are the i-th seed's ``train_iql`` callbacks, called at the same
-    points with its own policy and losses. Timings are the batched run's (every seed's
-    ``train_time_s`` is the time of all seeds' updates together). No resume or checkpoints.
+    ``evaluate[i]``, ``on_eval[i]`` and ``on_checkpoint[i]`` are the i-th seed's ``train_iql``
+    callbacks, called at the same points with its own policy, losses and checkpoint: the
+    ``clarify.iql.v1`` state its ``train_iql`` run would write (``implementation`` "fast"), so
+    ``train_iql(seed=s, resume=...)`` continues it, and ``resume`` (one state per seed, all at one
+    step) continues the seeds here from their own runs' states. Timings are the batched run's
+    (every seed's ``train_time_s`` is the time of all seeds' updates together).
     """
     config = config or IQLConfig()
     device = torch.device(device)
     seeds = [int(s) for s in seeds]
-    for name, callbacks in (("evaluate", evaluate), ("on_eval", on_eval)):
-        if callbacks is not None and len(callbacks) != len(seeds):
-            raise ClarifyError(f"train_iql_seeds: {len(callbacks)} {name} callbacks for {len(seeds)} seeds")
+    given = (("evaluate", evaluate), ("on_eval", on_eval), ("on_checkpoint", on_checkpoint), ("resume", resume))
+    for name, per_seed in given:
+        if per_seed is not None and len(per_seed) != len(seeds):
+            raise ClarifyError(f"train_iql_seeds: {len(per_seed)} {name} entries for {len(seeds)} seeds")
     transitions, obs_mean, obs_std = prepare_transitions(
         observations, actions, rewards, next_observations, terminals, config, device
     )
@@ -304,23 +332,46 @@ def train_iql_seeds(
         for seed in seeds
     ]
     policies = [IQLPolicy(learner.actor_layers(i), obs_mean, obs_std) for i in range(len(seeds))]
+    identities = [checkpoint_identity("fast", obs_dim, act_dim, seed, config) for seed in seeds]
     # The loop averages 3 S losses; seed i's are columns 3 i .. 3 i + 2, the same fp32 sums as its own.
-    names = tuple(f"{i}.{name}" for i in range(len(seeds)) for name in LOSS_NAMES)
-    loop = LoopState(names)
+    loop = LoopState(tuple(f"{i}.{name}" for i in range(len(seeds)) for name in LOSS_NAMES))
     curves: list[list[tuple[int, float]]] = [[] for _ in seeds]
+    if resume is not None:
+        own_loops = []
+        for i, state in enumerate(resume):
+            check_resumable(state, identities[i], config.num_updates)
+            learner.load_seed_state_dict(i, state["learner"])
+            samplers[i].generator.set_state(state["sampler"])
+            own_loops.append(loop_state_of_checkpoint(state, device))
+        loop = _merged(own_loops, loop.loss_names)
+        curves = [own.curve for own in own_loops]
+    start = loop.step
 
     def seed_losses(losses: dict[str, float], i: int) -> dict[str, float]:
         return {name: losses[f"{i}.{name}"] for name in LOSS_NAMES}
 
-    def evaluate_seeds(point: dict) -> None:
-        """At every evaluation point (the loop's checkpoint hook, timed as evaluation): each seed's."""
-        if evaluate is None:
-            return
+    def seed_loop(i: int) -> LoopState:
+        """The i-th seed's part of the loop, as its own run's loop would stand."""
+        assert loop.loss_sum is not None
+        return LoopState(
+            LOSS_NAMES, step=loop.step, curve=curves[i],
+            loss_history=[(step, seed_losses(losses, i)) for step, losses in loop.loss_history],
+            last_losses=seed_losses(loop.last_losses, i), loss_sum=loop.loss_sum[3 * i : 3 * i + 3],
+            loss_count=loop.loss_count,
+        )
+
+    def at_evaluation_point(point: dict) -> None:
+        """At every evaluation point (the loop's checkpoint hook, timed as evaluation), each seed's
+        evaluation, ``on_eval`` and checkpoint, in ``train_iql``'s order."""
         for i, policy in enumerate(policies):
-            score = float(evaluate[i](policy.act, point["step"]))
-            curves[i].append((point["step"], score))
-            if on_eval is not None:
-                on_eval[i](point["step"], score, seed_losses(loop.last_losses, i))
+            if evaluate is not None:
+                score = float(evaluate[i](policy.act, point["step"]))
+                curves[i].append((point["step"], score))
+                if on_eval is not None:
+                    on_eval[i](point["step"], score, seed_losses(loop.last_losses, i))
+            if on_checkpoint is not None:
+                state = learner.seed_state_dict(i), samplers[i].generator.get_state()
+                on_checkpoint[i](iql_checkpoint(identities[i], seed_loop(i), *state))
 
     def update() -> torch.Tensor:
         return learner.update(torch.stack([sampler.sample() for sampler in samplers])).flatten()
@@ -328,9 +379,9 @@ def train_iql_seeds(
     times = run_updates(
         update, loop, num_updates=config.num_updates, eval_every=config.eval_every, log_every=config.log_every,
         device=device, evaluate=None, on_eval=None, checkpoint=lambda state: {"step": state.step},
-        on_checkpoint=evaluate_seeds, name=f"iql x{len(seeds)} seeds", progress=progress,
+        on_checkpoint=at_evaluation_point, name=f"iql x{len(seeds)} seeds", progress=progress,
     )
-    trained = config.num_updates
+    trained = config.num_updates - start
     return [
         IQLResult(
             policy=policy.snapshot("cpu"),
@@ -342,6 +393,26 @@ def train_iql_seeds(
             eval_time_s=times.eval_s,
             compile_time_s=learner.compile_s,
             matmul_dtype=str(learner.matmul_dtype).removeprefix("torch."),
+            resumed_from=start,
         )
         for i, policy in enumerate(policies)
     ]
+
+
+def _merged(loops: list[LoopState], names: tuple[str, ...]) -> LoopState:
+    """One loop over every seed's losses (``names``: "i.loss") from the seeds' own loops."""
+    first = loops[0]
+    if any((own.step, own.loss_count) != (first.step, first.loss_count) for own in loops):
+        steps = sorted({own.step for own in loops})
+        raise ClarifyError(f"train_iql_seeds: the seeds' checkpoints are at different steps {steps}")
+    history = [
+        (step, {f"{i}.{k}": own.loss_history[row][1][k] for i, own in enumerate(loops) for k in LOSS_NAMES})
+        for row, (step, _) in enumerate(first.loss_history)
+    ]
+    assert all(own.loss_sum is not None for own in loops)
+    return LoopState(
+        names, step=first.step, loss_history=history,
+        last_losses={f"{i}.{k}": own.last_losses[k] for i, own in enumerate(loops) for k in LOSS_NAMES},
+        loss_sum=torch.cat([own.loss_sum for own in loops if own.loss_sum is not None]),
+        loss_count=first.loss_count,
+    )
