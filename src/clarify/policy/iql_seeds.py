@@ -27,9 +27,14 @@ rows where ``FastIQL``'s has 6 H, and a row of a GEMM does not depend on how man
 computed with it on this CPU's BLAS), per-seed reductions of the same length and layout under
 ``vmap``, and elementwise Adam and Polyak steps on tensors of the same shapes. On another BLAS
 (CUDA, say) a GEMM may pick another blocking for another shape; the test then shows it.
-``IQLConfig.compile`` compiles the vmapped loss gradients, which inductor fuses differently from
-the single run's: compiled runs agree with the eager single run to fp32 rounding (the test bounds
-it), not bit for bit.
+With ``IQLConfig.compile`` the vmapped loss gradients compile to other kernels than the single
+run's: each seed's gradients, parameters and Adam's state still equal its compiled run's alone
+(tested), but the actor loss it reports may differ by an ulp or two (measured: up to 1.2e-6),
+because inductor's kernel over [S, B] reduces the AWR-weighted NLL's value over the batch in
+another order than the single run's kernel over [B]; the test bounds it.
+
+``train_iql_seeds`` hands each seed's ``on_checkpoint`` the ``clarify.iql.v1`` state its own
+``train_iql`` run writes, so a seed continues alone or batched (``resume``).
 """
 
 from __future__ import annotations
