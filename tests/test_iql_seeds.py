@@ -196,11 +196,11 @@ def test_resuming_refuses_states_of_other_seeds_or_steps():
 def test_compiled_seeds_follow_each_seeds_compiled_run_alone():
     """With the loss gradients compiled (``compile="always"``), each seed's parameters and Adam's
     state still equal its compiled ``FastIQL`` run's alone exactly, but the actor loss it reports
-    may differ by fp32 rounding (measured: up to 1.2e-6 in 50 updates; the value and critic losses
-    were equal): inductor compiles the vmapped losses as kernels over [S, B] whose reduction of the
-    AWR-weighted NLL over the batch sums in another order than the single run's kernel over [B].
-    The losses are bounded instead, by the tolerance tests/test_iql.py holds the fast learner to
-    against CORL's; a mixed-up seed is far outside it."""
+    may differ by fp32 rounding (measured: up to 1.2e-6 over 50 updates; over 10, only the actor
+    loss differed, at 3-7 updates of 10 for each seed): inductor compiles the vmapped losses as
+    kernels over [S, B] whose reduction of the AWR-weighted NLL over the batch sums in another
+    order than the single run's kernel over [B]. The losses are bounded instead, by the tolerance
+    tests/test_iql.py holds the fast learner to against CORL's; a mixed-up seed is far outside it."""
     config = IQLConfig(hidden_dim=32, batch_size=64, num_updates=10, matmul_precision="float32", compile="always")
     transitions = _transitions()
     batched = SeedsIQL(OBS_DIM, ACT_DIM, config, SEEDS)

@@ -29,7 +29,7 @@ computed with it on this CPU's BLAS), per-seed reductions of the same length and
 (CUDA, say) a GEMM may pick another blocking for another shape; the test then shows it.
 With ``IQLConfig.compile`` the vmapped loss gradients compile to other kernels than the single
 run's: each seed's gradients, parameters and Adam's state still equal its compiled run's alone
-(tested), but the actor loss it reports may differ by an ulp or two (measured: up to 1.2e-6),
+(tested), but the actor loss it reports may differ by fp32 rounding (measured: up to 1.2e-6),
 because inductor's kernel over [S, B] reduces the AWR-weighted NLL's value over the batch in
 another order than the single run's kernel over [B]; the test bounds it.
 
