@@ -215,7 +215,7 @@ def format_probe(report: dict) -> str:
         task, paper = report["task"], report["paper_mr_ratio"]
         bound = (f"<= {REGIME_MR_RATIO_MAX[task]:g}" if task in REGIME_MR_RATIO_MAX
                  else f"within {REGIME_MR_RATIO_TOLERANCE:g} of the paper's")
-        paper_text = "" if paper is None else f", paper {paper:.2f}"
+        paper_text = "" if paper is None else f", paper {paper:.3f}"
         lines.append(f"  {'mr / true':<28}{report['mr_ratio']:6.2f}   (regime: {bound}{paper_text})")
     if "headroom" in report:
         verdict = "meets" if report["regime"] else "does not meet"
