@@ -265,7 +265,9 @@ def test_subskill_source_is_coherent_with_every_unskilled_episode_stalling():
 def test_wrong_goal_moves_only_a_goal_that_no_variation_moves():
     from clarify.data import scripted
 
-    assert scripted.WRONG_GOAL == dataclasses.replace(scripted.SUBSKILL, fixed_goal_shift=(-0.15, 0.0, 0.0))
+    assert scripted.WRONG_GOAL == dataclasses.replace(
+        scripted.SUBSKILL, decoy_slots="goal", fixed_goal_shift=(-0.15, 0.0, 0.0)
+    )
     firsts = np.zeros((4, 39))
     firsts[:, 4:7] = np.arange(12).reshape(4, 3)  # objects vary
     firsts[:, 36:39] = [0.0, 0.84, 0.02]  # one goal for every variation (sweep-into's)
@@ -277,11 +279,27 @@ def test_wrong_goal_moves_only_a_goal_that_no_variation_moves():
     np.testing.assert_array_equal(scripted.decoy_positions(firsts, scripted.WRONG_GOAL), firsts)
 
 
-def test_wrong_goal_equals_subskill_where_the_goal_varies():
+def test_the_wrong_goal_belief_leaves_the_objects_where_they_are():
+    from clarify.data import scripted
+
+    obs = np.arange(39, dtype=np.float32)
+    decoys = np.full((2, 39), 100.0)
+    habit = scripted.Habit(decoy_variation=1, belief_weight=0.75, stall_level=float("inf"))
+    goal_only = scripted.believe(obs, habit, decoys, scripted.WRONG_GOAL)
+    expected = obs.astype(np.float64)
+    expected[36:39] = 0.75 * 100.0 + 0.25 * obs[36:39]
+    np.testing.assert_array_equal(goal_only, expected)  # objects (4:7, 11:14) seen right, the goal wrong
+    both = scripted.believe(obs, habit, decoys, scripted.SUBSKILL)
+    np.testing.assert_array_equal(both[[4, 5, 6, 11, 12, 13]], 0.75 * 100.0 + 0.25 * obs[[4, 5, 6, 11, 12, 13]])
+    np.testing.assert_array_equal(both[36:39], expected[36:39])
+
+
+def test_wrong_goal_draws_what_subskill_draws():
     subskill = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="subskill")
     wrong_goal = generate_scripted(TASK, episodes=3, seed=5, workers=1, progress=False, source="wrong-goal")
     assert wrong_goal.source == "wrong-goal"
-    assert_same_arrays(subskill, wrong_goal)  # dial-turn's goal moves with the dial: nothing to displace
+    np.testing.assert_array_equal(subskill.variation, wrong_goal.variation)
+    np.testing.assert_array_equal(subskill.observations[::500], wrong_goal.observations[::500])
 
 
 def test_an_unskilled_subskill_episode_stops_at_its_plateau(monkeypatch):

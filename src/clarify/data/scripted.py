@@ -3,8 +3,8 @@
 Four sources share this module (``SCRIPTED_SOURCES``): ``scripted`` spoils the expert with zero-mean
 noise, ``coherent`` gives the unskilled agent coherent bad behaviour (below), ``subskill`` makes
 every unskilled episode also stop after a sub-skill (below), and ``wrong-goal`` is ``subskill`` whose
-unskilled agent also aims at a displaced goal where no variation moves the goal (below); all follow
-the same learning curve over the same notional runs.
+unskilled agent knows where the objects are but not where the goal is (below); all follow the same
+learning curve over the same notional runs.
 
 LiRE's datasets (NOTES.md) are the first ``quality x 100,000`` steps of each of three 1M-step SAC
 runs, concatenated: 5,000 uniformly random warm-up steps, then an agent that gets better episode by
@@ -40,13 +40,15 @@ them: in the states where the plateau lies, most of the data then holds still, s
 there too, while the true reward still marks the transitions that go on. Its episodes draw the same
 numbers as ``coherent``'s, so the two files differ only where an unskilled episode stalls.
 
-The ``wrong-goal`` source is ``subskill`` where, on a task whose goal no variation moves, the decoy's
-goal is the true goal moved by a fixed offset (``CoherentSchedule.fixed_goal_shift``, 0.15 m along -x,
-chosen from the geometry before any run: 2.5 x the object's x spread, 3 x the 0.05 m success radius),
-so an unskilled episode pushes the object, coherently, towards a point beside the goal. The offset is
-one-sided on purpose: a zero-mean one would average back to the true goal under imitation. It draws
-no new numbers and changes only the goal the expert is shown, so where the goal varies (dial-turn) or
-the expert ignores it (hammer) its files equal ``subskill``'s.
+The ``wrong-goal`` source is ``subskill`` whose unskilled agent sees the objects where they are but
+believes the goal is elsewhere (``CoherentSchedule.decoy_slots = "goal"``): another variation's goal
+where goals vary, and where no variation moves the goal (hammer, sweep-into), the true goal moved by a
+fixed offset (``CoherentSchedule.fixed_goal_shift``, 0.15 m along -x, chosen from the geometry before
+any run: 2.5 x the object's x spread, 3 x the 0.05 m success radius). So it reaches and grasps the
+object and pushes or carries it, coherently, towards a wrong place, until its plateau stops it: the
+early SAC agent that has learnt the object before the goal. The offset is one-sided on purpose: a
+zero-mean one would average back to the true goal under imitation. It draws the same numbers as
+``subskill``.
 
 Episodes run from poor to good within each notional run, as in a replay buffer. ``quality`` sets
 how far into the run the dataset reaches, so a higher quality holds more skilled episodes.
@@ -62,6 +64,7 @@ import warnings
 from collections.abc import Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -123,6 +126,8 @@ class CoherentSchedule:
     stall_high: float = 0.6
     hold_noise_std: float = 0.3
     """Gaussian jitter of a stalled hand's motion (the gripper action is kept)."""
+    decoy_slots: Literal["positions", "goal"] = "positions"
+    """What the wrong belief replaces: the object and goal positions, or the goal's only."""
     fixed_goal_shift: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Where no task variation moves the goal, the decoys' goal is the true one moved by this (m)."""
 
@@ -146,11 +151,12 @@ SCHEDULE = Schedule()
 COHERENT = CoherentSchedule()
 SUBSKILL = CoherentSchedule(stall_share=1.0)
 """The ``subskill`` source: every unskilled episode stops at its reward plateau."""
-WRONG_GOAL = CoherentSchedule(stall_share=1.0, fixed_goal_shift=(-0.15, 0.0, 0.0))
-"""The ``wrong-goal`` source: ``subskill``, and a fixed goal displaced in the unskilled agent's belief."""
+WRONG_GOAL = CoherentSchedule(stall_share=1.0, decoy_slots="goal", fixed_goal_shift=(-0.15, 0.0, 0.0))
+"""The ``wrong-goal`` source: ``subskill`` with the objects seen right and only the goal believed wrong."""
 SOURCE_SCHEDULES: dict[str, CoherentSchedule] = {"coherent": COHERENT, "subskill": SUBSKILL, "wrong-goal": WRONG_GOAL}
-GOAL_SLOTS = slice(36, 39)
+GOAL_SLOTS = np.r_[36:39]
 """The goal's entries of a Metaworld v3 observation (the last three of ``POSITION_SLOTS``)."""
+BELIEF_SLOTS = {"positions": POSITION_SLOTS, "goal": GOAL_SLOTS}
 METAWORLD_MAX_REWARD = 10.0
 
 
@@ -302,13 +308,7 @@ def rollout_episode(
             action = hold_jitter[t].copy()
             action[-1] = grip  # the hand stays put and keeps its grip
         else:
-            believed = obs.astype(np.float64)
-            if habit is not None:
-                assert decoys is not None
-                w = habit.belief_weight
-                believed[POSITION_SLOTS] = w * decoys[habit.decoy_variation, POSITION_SLOTS] + (1 - w) * believed[
-                    POSITION_SLOTS
-                ]
+            believed = obs.astype(np.float64) if habit is None else believe(obs, habit, decoys, schedule)
             expert_action = np.clip(expert.get_action(believed), -1.0, 1.0)
             action = expert_action + offset + gaussian[t]
             grip = float(expert_action[-1])
@@ -341,6 +341,15 @@ def _make_roller(task: str, seed: int, source: str):
         firsts = np.stack([env.reset(options={"variation": v})[0] for v in range(N_VARIATIONS)])
         decoys = decoy_positions(firsts, schedule)
     return lambda plan: rollout_episode(env, expert, spec, plan, seed, decoys, schedule)
+
+
+def believe(obs: np.ndarray, habit: Habit, decoys: np.ndarray | None, schedule: CoherentSchedule) -> np.ndarray:
+    """What an unskilled episode's expert is shown: ``obs`` with the belief's slots blended towards its decoy."""
+    assert decoys is not None
+    slots, w = BELIEF_SLOTS[schedule.decoy_slots], habit.belief_weight
+    believed = obs.astype(np.float64)
+    believed[slots] = w * decoys[habit.decoy_variation, slots] + (1 - w) * believed[slots]
+    return believed
 
 
 def decoy_positions(first_observations: np.ndarray, schedule: CoherentSchedule) -> np.ndarray:
