@@ -149,3 +149,28 @@ def test_bad_probe_options_exit_2_and_write_nothing(dataset_file, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
     assert not out.exists()
+
+
+def test_clarify_report_lists_every_probe_folder(tmp_path):
+    from clarify.report import write_report
+    from clarify.runs import write_json
+
+    info = {"source": "subskill", "quality": 5.0, "episodes": 300, "episode_success_rate": 0.2}
+    trivial = [fake_result("true", 80.0), fake_result("zero", 10.0), fake_result("bc", 12.0)]
+    import shutil
+    from pathlib import Path
+
+    committed_run = Path(__file__).parents[1] / "results/probes-regime/hammer-subskill-300ep-seed0/true-seed0"
+    shutil.copytree(committed_run, tmp_path / "a" / "true-seed0")  # a probe folder holds its runs
+    (tmp_path / "b").mkdir()
+    write_json(tmp_path / "a" / PROBE_FILE,
+               summarise([*trivial, fake_result("mr", 60.0)], "hammer", "success_rate", "long", info, "a.h5"))
+    write_json(tmp_path / "b" / PROBE_FILE, summarise(trivial, "dial-turn", "success_rate", "long", info, "b.h5"))
+    report = write_report(tmp_path)
+    table = next(t for t in report.tables if t.name == "probes")
+    assert [row[0] for row in table.rows] == ["a", "b"]
+    hammer, dial_turn = table.rows
+    assert hammer[6:13] == ["80.0 (1)", "10.0 (1)", "12.0 (1)", "60.0 (1)", "0.75 (0.002)", "68.0", "no"]
+    assert dial_turn[9:13] == ["–", "–", "68.0", "yes (mr not run)"]
+    assert (tmp_path / "report" / "probes.md").read_text() == table.markdown()
+    assert "probes,a,mr_ratio,value,0.75,,,,,,finished,0.0019" in (tmp_path / "report" / "probes.csv").read_text()

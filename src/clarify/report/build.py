@@ -7,6 +7,7 @@ from pathlib import Path
 
 from clarify.report.ablations import table4, table6
 from clarify.report.figures import plot_sweep
+from clarify.report.probes import probe_table
 from clarify.report.records import collect_runs
 from clarify.report.tables import Table, cost_table, human_table, status_table, table1, table2, table3
 from clarify.runs import atomic_write, os_error
@@ -37,6 +38,8 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     tables = [t for build in builds if (t := build(records, paper)) is not None]
     if (human := human_table(records)) is not None:
         tables.append(human)
+    if (probes := probe_table(root, skip=(out,))) is not None:
+        tables.append(probes)
     tables.append(status_table(records))
     try:
         (out / "figures").mkdir(parents=True, exist_ok=True)
