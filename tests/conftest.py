@@ -32,3 +32,20 @@ def synthetic_dataset(task="dial-turn", episodes=4, length=500, seed=0, obs_dim=
 @pytest.fixture
 def tiny_dataset():
     return synthetic_dataset()
+
+
+def assert_same_state(a, b, where="state"):
+    """Nested states equal bit for bit (tensors with torch.equal)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert torch.equal(a, b), f"{where}: differs by {(a - b).abs().max().item():.3g}"
+    elif isinstance(a, dict):
+        assert set(a) == set(b), where
+        for key in a:
+            assert_same_state(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_state(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where

@@ -36,6 +36,7 @@ from clarify.policy.iql import (
     twin_q_loss,
     unpack_transitions,
 )
+from conftest import assert_same_state
 
 OBS_DIM, ACT_DIM = 7, 3
 
@@ -341,10 +342,10 @@ def test_learner_state_keeps_the_layout_of_the_checkpoints_already_written(tmp_p
     restored = make_learner(OBS_DIM, ACT_DIM, config, seed=9)
     torch.save(state, tmp_path / "learner.pt")
     restored.load_state_dict(torch.load(tmp_path / "learner.pt", weights_only=True))
-    _assert_same(restored.state_dict(), state)
+    assert_same_state(restored.state_dict(), state)
     batch = _batch(seed=3)
     assert torch.equal(restored.update(batch), learner.update(batch))
-    _assert_same(restored.state_dict(), learner.state_dict())
+    assert_same_state(restored.state_dict(), learner.state_dict())
 
 
 def test_forced_bf16_gradients_point_the_same_way():
@@ -567,22 +568,6 @@ def test_bad_inputs_raise_clarify_errors():
 # ---- resuming ------------------------------------------------------------------------------------
 
 
-def _assert_same(a, b, where="state"):
-    """Nested states equal bit for bit (tensors with torch.equal)."""
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
-    elif isinstance(a, dict):
-        assert set(a) == set(b), where
-        for key in a:
-            _assert_same(a[key], b[key], f"{where}.{key}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b)):
-            _assert_same(x, y, f"{where}[{i}]")
-    else:
-        assert a == b, where
-
-
 _RESUME_CONFIG = IQLConfig(hidden_dim=32, batch_size=64, num_updates=40, eval_every=10, log_every=7, compile="never")
 
 
@@ -611,15 +596,15 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path, implementation):
     assert resumed.resumed_from == 20
     assert resumed.curve == full.curve and len(full.curve) == 4
     assert resumed.loss_history == full.loss_history and resumed.losses == full.losses
-    _assert_same(resumed.policy.state_dict(), full.policy.state_dict(), "policy")
-    _assert_same(resumed_states[-1], states[-1])  # networks, targets, optimisers, sampler, logs
+    assert_same_state(resumed.policy.state_dict(), full.policy.state_dict(), "policy")
+    assert_same_state(resumed_states[-1], states[-1])  # networks, targets, optimisers, sampler, logs
 
 
 def test_resuming_a_finished_run_trains_nothing_and_other_runs_are_refused():
     full, states, _ = _resume_run("fast")
     again, _, evals = _resume_run("fast", resume=states[-1])
     assert evals == [] and again.curve == full.curve
-    _assert_same(again.policy.state_dict(), full.policy.state_dict())
+    assert_same_state(again.policy.state_dict(), full.policy.state_dict())
     other_config = IQLConfig(**{**_RESUME_CONFIG.__dict__, "beta": 1.0})
     with pytest.raises(ClarifyError, match="iql.beta"):
         _resume_run("fast", resume=states[0], config=other_config)

@@ -11,6 +11,7 @@ import torch
 from clarify.errors import ClarifyError
 from clarify.policy.iql import IQLConfig, TransitionSampler, make_learner, pack_transitions, train_iql
 from clarify.policy.iql_seeds import SeedsIQL, train_iql_seeds
+from conftest import assert_same_state
 
 OBS_DIM, ACT_DIM = 7, 3
 SEEDS = (3, 0, 7)  # not in order, not from 0: a seed is its number, not its position
@@ -30,23 +31,6 @@ def _transitions(n: int = 400) -> torch.Tensor:
 def _samplers(transitions: torch.Tensor, config: IQLConfig) -> list[TransitionSampler]:
     """Each seed's sampler as ``train_iql`` builds it (generator seeded ``seed + 1``)."""
     return [TransitionSampler(transitions, config.batch_size, torch.Generator().manual_seed(s + 1)) for s in SEEDS]
-
-
-def _assert_same(a, b, where="state"):
-    """Nested states equal bit for bit (tensors with torch.equal)."""
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
-        assert torch.equal(a, b), f"{where}: differs by {(a - b).abs().max().item():.3g}"
-    elif isinstance(a, dict):
-        assert set(a) == set(b), where
-        for key in a:
-            _assert_same(a[key], b[key], f"{where}.{key}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b)):
-            _assert_same(x, y, f"{where}[{i}]")
-    else:
-        assert a == b, where
 
 
 _UPDATES = 50
@@ -73,15 +57,15 @@ def test_every_seed_equals_its_run_alone_bit_for_bit(config):
     assert torch.equal(torch.get_rng_state(), global_state)  # every draw from the seeds' own generators
     alone = [make_learner(OBS_DIM, ACT_DIM, config, seed=s) for s in SEEDS]
     for i, learner in enumerate(alone):
-        _assert_same(batched.seed_state_dict(i), learner.state_dict(), f"seed {SEEDS[i]} initial")
+        assert_same_state(batched.seed_state_dict(i), learner.state_dict(), f"seed {SEEDS[i]} initial")
     batched_samplers, own_samplers = _samplers(transitions, config), _samplers(transitions, config)
     for step in range(_UPDATES):
         losses = batched.update(torch.stack([sampler.sample() for sampler in batched_samplers]))
         assert losses.shape == (len(SEEDS), 3)
         for i, (learner, sampler) in enumerate(zip(alone, own_samplers)):
-            _assert_same(losses[i], learner.update(sampler.sample()), f"seed {SEEDS[i]} losses at update {step}")
+            assert_same_state(losses[i], learner.update(sampler.sample()), f"seed {SEEDS[i]} losses at update {step}")
     for i, learner in enumerate(alone):
-        _assert_same(batched.seed_state_dict(i), learner.state_dict(), f"seed {SEEDS[i]} after {_UPDATES} updates")
+        assert_same_state(batched.seed_state_dict(i), learner.state_dict(), f"seed {SEEDS[i]} after {_UPDATES} updates")
         for (weight, bias), (own_weight, own_bias) in zip(batched.actor_layers(i), learner.actor_layers()):
             assert torch.equal(weight, own_weight) and torch.equal(bias, own_bias)
     finals = [learner.state_dict()["params"]["w1"] for learner in alone]
@@ -124,7 +108,7 @@ def test_train_iql_seeds_returns_each_seeds_train_iql_result():
         assert result.curve == alone.curve, seed
         assert log == own_log, seed
         assert result.loss_history == alone.loss_history and result.losses == alone.losses, seed
-        _assert_same(result.policy.state_dict(), alone.policy.state_dict(), f"seed {seed} policy")
+        assert_same_state(result.policy.state_dict(), alone.policy.state_dict(), f"seed {seed} policy")
         assert result.matmul_dtype == "float32" and result.train_time_s > 0
     assert results[0].curve != results[1].curve
 
@@ -165,7 +149,7 @@ def test_each_seeds_checkpoints_are_its_train_iql_checkpoints_and_resume_exactly
         train_iql(**data, config=_RESUME_CONFIG, seed=seed, progress=False, on_checkpoint=alone.append,
                   evaluate=_scorer(seed, data["observations"][:8]))
         assert [state["step"] for state in own_states] == [10, 20, 30, 40]
-        _assert_same(own_states, alone, f"seed {seed} checkpoints")
+        assert_same_state(own_states, alone, f"seed {seed} checkpoints")
 
     torch.save([own[1] for own in states], tmp_path / "halfway.pt")
     halfway = torch.load(tmp_path / "halfway.pt", weights_only=True)
@@ -173,13 +157,13 @@ def test_each_seeds_checkpoints_are_its_train_iql_checkpoints_and_resume_exactly
     for seed, result, expected in zip(SEEDS, resumed, full):
         assert result.resumed_from == 20 and result.curve == expected.curve and len(result.curve) == 4, seed
         assert result.loss_history == expected.loss_history and result.losses == expected.losses, seed
-        _assert_same(result.policy.state_dict(), expected.policy.state_dict(), f"seed {seed} policy")
-    _assert_same([own[-1] for own in resumed_states], [own[-1] for own in states])
+        assert_same_state(result.policy.state_dict(), expected.policy.state_dict(), f"seed {seed} policy")
+    assert_same_state([own[-1] for own in resumed_states], [own[-1] for own in states])
 
     alone_resumed = train_iql(**data, config=_RESUME_CONFIG, seed=SEEDS[1], progress=False, resume=halfway[1],
                               evaluate=_scorer(SEEDS[1], data["observations"][:8]))
     assert alone_resumed.curve == full[1].curve
-    _assert_same(alone_resumed.policy.state_dict(), full[1].policy.state_dict())
+    assert_same_state(alone_resumed.policy.state_dict(), full[1].policy.state_dict())
 
 
 def test_resuming_refuses_states_of_other_seeds_or_steps():
@@ -214,4 +198,4 @@ def test_compiled_seeds_follow_each_seeds_compiled_run_alone():
     assert batched._loss_gradients.compiled is not None and batched.compile_s > 0  # it did not fall back
     assert all(learner._loss_gradients.compiled is not None for learner in alone)
     for i, learner in enumerate(alone):
-        _assert_same(batched.seed_state_dict(i), learner.state_dict(), f"seed {SEEDS[i]}")
+        assert_same_state(batched.seed_state_dict(i), learner.state_dict(), f"seed {SEEDS[i]}")

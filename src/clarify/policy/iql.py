@@ -454,7 +454,45 @@ def cosine_actor_lr(config: IQLConfig, num_updates: int) -> float:
     return config.actor_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-class FastIQL:
+class StackedIQLUpdate:
+    """The step ``FastIQL`` and ``clarify.policy.iql_seeds.SeedsIQL`` share once a subclass's
+    ``compute_gradients`` has written the gradients: one fused Adam step, the Polyak update of the
+    target critics, the actor's cosine learning rate."""
+
+    config: IQLConfig
+    optimizer: torch.optim.Adam
+    num_updates: int
+    _targets: list[torch.Tensor]
+    _sources: list[torch.Tensor]
+    _actor_group: dict
+    _loss_gradients: Callable
+
+    def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    @property
+    def compile_s(self) -> float:
+        """Seconds the one-off ``torch.compile`` of the loss gradients took so far (0 when not compiled)."""
+        compiled = self._loss_gradients
+        if not isinstance(compiled, CompiledOrEager) or compiled.first_call_s is None:
+            return 0.0
+        return compiled.first_call_s
+
+    @torch.inference_mode()  # no autograd here: skipping its dispatch bookkeeping saves ~2 us per op
+    def update(self, batch: torch.Tensor) -> torch.Tensor:
+        """One IQL step on a packed batch (FastIQL: [B, ...]; SeedsIQL: [S, B, ...]); returns the losses
+        (value, q, actor), detached ([3], or [S, 3])."""
+        cfg = self.config
+        losses = self.compute_gradients(batch)
+        self.optimizer.step()
+        torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
+        self.num_updates += 1
+        if cfg.actor_lr_schedule == "cosine":
+            self._actor_group["lr"] = cosine_actor_lr(cfg, self.num_updates)
+        return losses
+
+
+class FastIQL(StackedIQLUpdate):
     """ReferenceIQL's update on one ``StackedMLP`` of the six networks, what ``train_iql`` runs.
 
     ``self.net`` stacks the networks of ``SLOTS[:6]``; its output layer has A rows for every network
@@ -546,27 +584,7 @@ class FastIQL:
             if reference.actor.log_std is not None:
                 self.params["log_std"].copy_(reference.actor.log_std)
 
-    @property
-    def compile_s(self) -> float:
-        """Seconds the one-off ``torch.compile`` of the loss gradients took so far (0 when not compiled)."""
-        compiled = self._loss_gradients
-        if not isinstance(compiled, CompiledOrEager) or compiled.first_call_s is None:
-            return 0.0
-        return compiled.first_call_s
-
     # -- the update ----------------------------------------------------------------------------
-
-    @torch.inference_mode()  # no autograd here: skipping its dispatch bookkeeping saves ~2 us per op
-    def update(self, batch: torch.Tensor) -> torch.Tensor:
-        """One IQL step on a packed batch; returns (value_loss, q_loss, actor_loss), detached."""
-        cfg = self.config
-        losses = self.compute_gradients(batch)
-        self.optimizer.step()
-        torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
-        self.num_updates += 1
-        if cfg.actor_lr_schedule == "cosine":
-            self._actor_group["lr"] = cosine_actor_lr(cfg, self.num_updates)
-        return losses
 
     @torch.inference_mode()
     def compute_gradients(self, batch: torch.Tensor) -> torch.Tensor:

@@ -61,11 +61,11 @@ from clarify.policy.iql import (
     CompiledOrEager,
     IQLPolicy,
     IQLResult,
+    StackedIQLUpdate,
     TransitionSampler,
     adam_group_views,
     check_resumable,
     checkpoint_identity,
-    cosine_actor_lr,
     cpu_copy,
     fused_adam,
     init_iql_structure,
@@ -84,7 +84,7 @@ ONLINE_PER_SEED = NETWORKS - TARGETS_PER_SEED
 """The networks Adam updates of one seed: q1, q2, value, actor (``TRAINED``)."""
 
 
-class SeedsIQL:
+class SeedsIQL(StackedIQLUpdate):
     """``FastIQL``'s update for ``len(seeds)`` independent runs at once (see the module docstring).
 
     ``update`` takes S packed batches as one [S, B, width] tensor (seed s's batch at row s) and
@@ -197,26 +197,6 @@ class SeedsIQL:
         return fused_adam(groups, self.device), per_seed
 
     # -- the update ------------------------------------------------------------------------------
-
-    @property
-    def compile_s(self) -> float:
-        """Seconds of the one-off ``torch.compile`` of the loss gradients (0 when not compiled)."""
-        compiled = self._loss_gradients
-        if not isinstance(compiled, CompiledOrEager) or compiled.first_call_s is None:
-            return 0.0
-        return compiled.first_call_s
-
-    @torch.inference_mode()
-    def update(self, batches: torch.Tensor) -> torch.Tensor:
-        """One IQL step of every seed on its packed batch (``batches[i]``); returns the losses [S, 3]."""
-        cfg = self.config
-        losses = self.compute_gradients(batches)
-        self.optimizer.step()
-        torch._foreach_lerp_(self._targets, self._sources, cfg.target_update_rate)
-        self.num_updates += 1
-        if cfg.actor_lr_schedule == "cosine":
-            self._actor_group["lr"] = cosine_actor_lr(cfg, self.num_updates)
-        return losses
 
     @torch.inference_mode()
     def compute_gradients(self, batches: torch.Tensor) -> torch.Tensor:
