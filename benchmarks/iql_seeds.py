@@ -40,21 +40,12 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
+from iql_throughput import synthetic_transitions  # noqa: E402  (benchmarks/ is the script's own folder)
 
-from clarify.policy.iql import IQLConfig, TransitionSampler, make_learner, pack_transitions  # noqa: E402
+from clarify.policy.iql import IQLConfig, TransitionSampler, make_learner  # noqa: E402
 from clarify.policy.iql_seeds import SeedsIQL  # noqa: E402
 
 WAYS = ("batched", "fast", "reference")
-
-
-def synthetic_transitions(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> torch.Tensor:
-    """Normalised-looking random transitions, packed as ``train_iql`` packs them."""
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, obs_dim, generator=g)
-    actions = torch.rand(n, act_dim, generator=g) * 2 - 1
-    rewards = torch.rand(n, generator=g)
-    next_obs = obs + 0.1 * torch.randn(n, obs_dim, generator=g)
-    return pack_transitions(obs, actions, rewards, next_obs, torch.zeros(n))
 
 
 def _digest(params: dict[str, torch.Tensor]) -> str:
@@ -73,7 +64,7 @@ def worker(way: str, seeds: list[int], args: argparse.Namespace) -> dict:
         hidden_dim=args.hidden_dim, batch_size=args.batch_size, matmul_precision="float32", compile=args.compile,
         num_updates=args.warmup + args.updates,
     )
-    transitions = synthetic_transitions(50_000, args.obs_dim, args.act_dim)
+    transitions = synthetic_transitions(50_000, args.obs_dim, args.act_dim, torch.device("cpu"))
     samplers = [
         TransitionSampler(transitions, config.batch_size, torch.Generator().manual_seed(seed + 1)) for seed in seeds
     ]

@@ -49,3 +49,16 @@ def assert_same_state(a, b, where="state"):
             assert_same_state(x, y, f"{where}[{i}]")
     else:
         assert a == b, where
+
+
+def random_iql_batch(size: int, obs_dim: int, act_dim: int, seed: int = 0) -> torch.Tensor:
+    """Random transitions packed as ``train_iql`` packs them (s' near s; a fifth of them terminal)."""
+    from clarify.policy.iql import pack_transitions
+
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(size, obs_dim, generator=g)
+    actions = torch.rand(size, act_dim, generator=g) * 2 - 1
+    rewards = torch.rand(size, generator=g)
+    next_obs = obs + 0.1 * torch.randn(size, obs_dim, generator=g)
+    terminals = torch.rand(size, generator=g) < 0.2  # exercise the done mask
+    return pack_transitions(obs, actions, rewards, next_obs, terminals)

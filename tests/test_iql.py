@@ -30,13 +30,12 @@ from clarify.policy.iql import (
     gaussian_bc_loss,
     iql_losses,
     make_learner,
-    pack_transitions,
     state_normalizer,
     train_iql,
     twin_q_loss,
     unpack_transitions,
 )
-from conftest import assert_same_state
+from conftest import assert_same_state, random_iql_batch
 
 OBS_DIM, ACT_DIM = 7, 3
 
@@ -89,13 +88,7 @@ def test_state_normalizer_adds_eps_to_std():
 
 
 def _batch(batch_size: int = 64, seed: int = 0) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(batch_size, OBS_DIM, generator=g)
-    actions = torch.rand(batch_size, ACT_DIM, generator=g) * 2 - 1
-    rewards = torch.rand(batch_size, generator=g)
-    next_obs = obs + 0.1 * torch.randn(batch_size, OBS_DIM, generator=g)
-    terminals = torch.rand(batch_size, generator=g) < 0.2  # exercise the done mask
-    return pack_transitions(obs, actions, rewards, next_obs, terminals)
+    return random_iql_batch(batch_size, OBS_DIM, ACT_DIM, seed)
 
 
 def _pair(config: IQLConfig, seed: int = 1) -> tuple[ReferenceIQL, FastIQL]:

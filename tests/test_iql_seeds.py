@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from clarify.errors import ClarifyError
-from clarify.policy.iql import IQLConfig, TransitionSampler, make_learner, pack_transitions, train_iql
+from clarify.policy.iql import IQLConfig, TransitionSampler, make_learner, train_iql
 from clarify.policy.iql_seeds import SeedsIQL, train_iql_seeds
-from conftest import assert_same_state
+from conftest import assert_same_state, random_iql_batch
 
 OBS_DIM, ACT_DIM = 7, 3
 SEEDS = (3, 0, 7)  # not in order, not from 0: a seed is its number, not its position
@@ -19,13 +19,7 @@ _EXACT = dict(matmul_precision="float32", compile="never")
 
 
 def _transitions(n: int = 400) -> torch.Tensor:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(n, OBS_DIM, generator=g)
-    actions = torch.rand(n, ACT_DIM, generator=g) * 2 - 1
-    rewards = torch.rand(n, generator=g)
-    next_obs = obs + 0.1 * torch.randn(n, OBS_DIM, generator=g)
-    terminals = torch.rand(n, generator=g) < 0.2  # exercise the done mask
-    return pack_transitions(obs, actions, rewards, next_obs, terminals)
+    return random_iql_batch(n, OBS_DIM, ACT_DIM)
 
 
 def _samplers(transitions: torch.Tensor, config: IQLConfig) -> list[TransitionSampler]:
