@@ -34,11 +34,12 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 IMAGES = Path(__file__).resolve().parents[1] / "docs" / "images"
-# Six 6-step segments per batch of three: each video renders in seconds on a CPU. The encoder trains
-# long enough after each batch for the page to show its "retraining" state.
+# Six 6-step segments per batch of three: each video renders in seconds on a CPU. The page shows its
+# "retraining" state as soon as a batch is sent (the server sets it before it starts to train), so the
+# encoder needs only a few hundred steps for the state to be on screen when the screenshot is taken.
 RUN = {"task": "dial-turn", "method": "clarify", "feedback": 6, "query_batch": 3, "segment_length": 6,
        "heldout_pairs": 50, "heldout_segments": 50,
-       "encoder": {"n_init_steps": 1500, "n_emb_steps": 1500}}
+       "encoder": {"n_init_steps": 300, "n_emb_steps": 100}}
 SERVER = """
 import sys, json
 from clarify.configs import resolve

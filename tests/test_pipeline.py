@@ -189,7 +189,9 @@ def test_train_help_lists_every_knob(capsys):
     assert "default: 0.0003" in text
 
 
-def test_clarify_method_runs_and_plots(dataset_path, tmp_path, capsys):
+def test_clarify_method_runs_and_plots(dataset_path, tmp_path, capsys, monkeypatch):
+    from sklearn.manifold import TSNE
+
     path, _ = dataset_path
     out = tmp_path / "clarify"
     assert _train(["--task", "dial-turn", "--method", "clarify", "--dataset", str(path), "--out", str(out),
@@ -203,16 +205,23 @@ def test_clarify_method_runs_and_plots(dataset_path, tmp_path, capsys):
     for name in ("feedback.png", "distance_histograms.png", "policy_curve.png", "embedding_tsne.png"):
         (run.figures / name).unlink()
     capsys.readouterr()
+    embedded = []
+    fit_transform = TSNE.fit_transform
+    monkeypatch.setattr(TSNE, "fit_transform", lambda self, z: embedded.append(len(z)) or fit_transform(self, z))
     assert main(["plot", str(out)]) == 0
     for name in ("feedback.png", "distance_histograms.png", "policy_curve.png", "embedding_tsne.png"):
         assert (run.figures / name).is_file(), name
+    assert embedded == [RunDir(out).read_config()["heldout_segments"]]  # the t-SNE embeds the held-out count
 
 
 @pytest.mark.parametrize("method", ["mr", "oppo"])  # IQL's learner and OPPO's own: both checkpoint their policy
 def test_a_kill_during_policy_learning_resumes_to_the_uninterrupted_curve(dataset_path, tmp_path, monkeypatch, method):
     path, _ = dataset_path
-    config = resolve("smoke", {"task": "dial-turn", "method": method, "feedback": 50})
+    # OPPO's smoke update costs ~0.3 s on a busy CPU: 20 updates, evaluated twice, are enough here.
+    shorter = {"oppo": {"num_updates": 20, "eval_every": 10}} if method == "oppo" else {}
+    config = resolve("smoke", {"task": "dial-turn", "method": method, "feedback": 50, **shorter})
     reference = Run(config, path, tmp_path / "ref", progress=False).execute()
+    assert len(reference["policy"]["curve"]) >= 2
 
     from clarify.policy.evaluate import PolicyEvaluator
 

@@ -133,3 +133,40 @@ def test_a_failed_write_leaves_no_file(tmp_path, recorded, monkeypatch):
     with pytest.raises(ClarifyError, match="clip.mp4: No space left on device"):
         write_render(recorded, 0, 3, out, size=16)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_dataset_renderer_makes_one_env_on_one_thread_and_draws_what_a_fresh_env_draws(tmp_path, recorded,
+                                                                                         monkeypatch):
+    import threading
+
+    import clarify.tasks.render as task_render
+    from clarify.label_app.videos import DatasetRenderer
+
+    made: list[str] = []
+
+    def counted_make_env(*args, **kwargs):
+        made.append(threading.current_thread().name)
+        return make_env(*args, **kwargs)
+
+    monkeypatch.setattr(task_render, "make_env", counted_make_env)
+    starts = (0, 120, 300)
+    renderer = DatasetRenderer(recorded, segment_length=4, size=64)
+    callers = [threading.Thread(target=renderer, args=(s, tmp_path / f"{s}.mp4")) for s in starts]
+    for caller in callers:  # each video asked for from another thread, as the label app's workers do
+        caller.start()
+        caller.join()
+    renderer.close()
+    assert len(made) == 1 and made[0].startswith("clarify-render")
+    for s in starts:  # the reused env (reset to each segment's variation) draws what a fresh one draws
+        fresh = render_segment(recorded, s, 4, size=64)
+        _, decoded = _read_video(tmp_path / f"{s}.mp4")
+        assert decoded.shape == fresh.shape
+        assert np.abs(decoded.astype(int) - fresh.astype(int)).mean() < 8  # lossy, but the same picture
+    assert len(made) == 1 + len(starts)  # render_segment made its own envs
+
+
+def test_a_renderer_of_another_size_is_refused(tmp_path, recorded):
+    from clarify.tasks.render import StateRenderer
+
+    with pytest.raises(ValueError, match="at 64 px, seed 5, cannot render dial-turn at 32 px"):
+        write_render(recorded, 0, 4, tmp_path / "x.png", size=32, renderer=StateRenderer("dial-turn", 64, 5))

@@ -12,7 +12,7 @@ from clarify.data.dataset import OfflineDataset
 from clarify.data.io import check_writable
 from clarify.errors import ClarifyError
 from clarify.runs import atomic_write
-from clarify.tasks.render import render_states
+from clarify.tasks.render import StateRenderer, render_states
 
 FORMATS = (".png", ".mp4", ".gif")
 """What ``write_render`` writes, by the output's extension."""
@@ -50,11 +50,22 @@ def render_segment(dataset: OfflineDataset, start: int, length: int, size: int =
     return _render_rows(dataset, np.arange(start, start + length), size)
 
 
-def _render_rows(dataset: OfflineDataset, rows: np.ndarray, size: int) -> np.ndarray:
+def render_seed(dataset: OfflineDataset) -> int:
+    """The seed whose env has the dataset's Metaworld variations (an unseeded file renders with 0)."""
+    return max(dataset.seed, 0)
+
+
+def _render_rows(dataset: OfflineDataset, rows: np.ndarray, size: int,
+                 renderer: StateRenderer | None = None) -> np.ndarray:
     assert dataset.qpos is not None and dataset.qvel is not None
     variation = None if dataset.variation is None else int(dataset.variation[rows[0]])
-    seed = max(dataset.seed, 0)
-    return render_states(dataset.task, dataset.qpos[rows], dataset.qvel[rows], variation, size, seed=seed)
+    if renderer is None:
+        return render_states(dataset.task, dataset.qpos[rows], dataset.qvel[rows], variation, size,
+                             seed=render_seed(dataset))
+    if (renderer.spec.name, renderer.size, renderer.seed) != (dataset.task, size, render_seed(dataset)):
+        raise ValueError(f"a renderer of {renderer.spec.name} at {renderer.size} px, seed {renderer.seed}, "
+                         f"cannot render {dataset.task} at {size} px, seed {render_seed(dataset)}")
+    return renderer.frames(dataset.qpos[rows], dataset.qvel[rows], variation)
 
 
 def write_render(
@@ -65,13 +76,16 @@ def write_render(
     size: int = 128,
     tiles: int = 8,
     fps: int = 33,
+    renderer: StateRenderer | None = None,
 ) -> int:
     """Render ``dataset[start:start + length]`` to ``out`` and return the number of frames written.
 
     ``.png``: a strip of ``min(tiles, length)`` evenly spaced frames side by side (only those are
     rendered); ``.mp4``: H.264 in ``yuv420p`` (what browsers play) at ``fps``, an odd ``size``
     padded by one pixel; ``.gif``: every frame at ``fps``. Everything is checked before rendering;
-    the file is written through a temp file and renamed into place.
+    the file is written through a temp file and renamed into place. ``renderer``: an open
+    :class:`StateRenderer` of the dataset's task, ``size`` and :func:`render_seed` to reuse (else a
+    temporary one).
     """
     out = Path(out)
     suffix = out.suffix.lower()
@@ -91,9 +105,9 @@ def write_render(
 
     if suffix == ".png":
         rows = start + np.unique(np.linspace(0, length - 1, min(tiles, length)).round().astype(int))
-        frames = _render_rows(dataset, rows, size)
+        frames = _render_rows(dataset, rows, size, renderer)
     else:
-        frames = _render_rows(dataset, np.arange(start, start + length), size)
+        frames = _render_rows(dataset, np.arange(start, start + length), size, renderer)
     def write(tmp: Path) -> None:
         if suffix == ".png":
             imageio.imwrite(tmp, np.concatenate(list(frames), axis=1), format="png")

@@ -217,6 +217,7 @@ class LabelSession:
 
     def close(self) -> None:
         self.store.close()
+        self.videos.close()
 
 
 class RunSession(LabelSession):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from clarify.data.dataset import OfflineDataset
@@ -27,15 +28,38 @@ def clip_fps(segment_length: int) -> int:
     return max(1, round(segment_length / CLIP_SECONDS))
 
 
-def dataset_renderer(dataset: OfflineDataset, segment_length: int, size: int = DEFAULT_SIZE) -> Renderer:
-    from clarify.data.render import write_render
+class DatasetRenderer:
+    """``render(start, out)`` for one dataset: one env and GL context, kept on one thread of its own.
 
-    fps = clip_fps(segment_length)
+    Making the env costs seconds per video otherwise (2.3 s of a 6-step dial-turn clip's 6.3 s
+    here), and an OpenGL context must stay on the thread that made it, whichever thread asks.
+    """
 
-    def render(start: int, out: Path) -> None:
-        write_render(dataset, int(start), segment_length, out, size=size, fps=fps)
+    def __init__(self, dataset: OfflineDataset, segment_length: int, size: int = DEFAULT_SIZE):
+        from clarify.data.render import render_seed
+        from clarify.tasks.render import StateRenderer
 
-    return render
+        self.dataset, self.segment_length, self.size = dataset, segment_length, size
+        self._states = StateRenderer(dataset.task, size, render_seed(dataset))
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="clarify-render")
+
+    def __call__(self, start: int, out: Path) -> None:
+        self._thread.submit(self._write, int(start), out).result()
+
+    def _write(self, start: int, out: Path) -> None:
+        from clarify.data.render import write_render
+
+        write_render(self.dataset, start, self.segment_length, out, size=self.size,
+                     fps=clip_fps(self.segment_length), renderer=self._states)
+
+    def close(self) -> None:
+        """Free the env on its own thread and stop the thread."""
+        self._thread.submit(self._states.close).result()
+        self._thread.shutdown()
+
+
+def dataset_renderer(dataset: OfflineDataset, segment_length: int, size: int = DEFAULT_SIZE) -> DatasetRenderer:
+    return DatasetRenderer(dataset, segment_length, size)
 
 
 class VideoCache:
@@ -62,3 +86,9 @@ class VideoCache:
                     self._render(int(start), self.path(start))
             if on_done is not None:
                 on_done(int(start))
+
+    def close(self) -> None:
+        """Free what the renderer holds (a :class:`DatasetRenderer`'s env); other renderers hold nothing."""
+        close = getattr(self._render, "close", None)
+        if close is not None:
+            close()

@@ -87,8 +87,10 @@ def plot_run(root: str | Path) -> list[Path]:
     return written
 
 
-def plot_embedding(run: RunDir, plt=None, n_segments: int = 1000) -> Path:
-    """t-SNE of segment embeddings coloured by normalised true return (the paper's Figure 4)."""
+def plot_embedding(run: RunDir, plt=None, n_segments: int | None = None) -> Path:
+    """t-SNE of segment embeddings coloured by normalised true return (the paper's Figure 4), over
+    ``n_segments`` segments (default: as many as the run's held-out diagnostics, ``heldout_segments``,
+    and at least 100, a few times the perplexity of 30)."""
     from sklearn.manifold import TSNE
 
     from clarify.configs import from_dict
@@ -103,7 +105,8 @@ def plot_embedding(run: RunDir, plt=None, n_segments: int = 1000) -> Path:
     segments = SegmentIndex.of(dataset, config.segment_length)
     encoder = EncoderTrainer(dataset.view(), segments, config.encoder, device="cpu", seed=config.seed)
     encoder.load_state_dict(load_torch(run.checkpoints / "encoder.pt"))
-    starts = segments.sample(np.random.default_rng(config.seed), n_segments)
+    count = max(config.heldout_segments, 100) if n_segments is None else n_segments
+    starts = segments.sample(np.random.default_rng(config.seed), count)
     z = encoder.embed(starts)
     returns = segments.segment_sums(dataset.rewards, starts)
     value = (returns - returns.min()) / max(returns.max() - returns.min(), 1e-12)
