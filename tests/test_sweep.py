@@ -505,6 +505,24 @@ def test_a_sweep_killed_in_its_first_seconds_leaves_no_process(tmp_path):
             os.kill(pid, signal.SIGKILL)
 
 
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="needs POSIX signal masks")
+@pytest.mark.timeout(120)
+def test_a_worker_interrupted_while_it_starts_survives_to_run_its_job():
+    """Ctrl-C reaches every process of the group; a worker still in its imports (before its initializer ignores
+    SIGINT) used to die of it and break the pool, turning the sweep's exit 130 into a failed cell and exit 1."""
+    from clarify.sweep.executor import LocalExecutor
+
+    executor = LocalExecutor(workers=1)
+    try:
+        future = executor.submit(os.getpid)  # spawns the worker
+        (worker,) = executor._pool._processes.values()
+        os.kill(worker.pid, signal.SIGINT)  # at once: the new interpreter is still starting
+        assert future.result(timeout=60) == worker.pid
+        assert executor.submit(os.getpid).result(timeout=60) == worker.pid  # the same worker, not a new pool
+    finally:
+        executor.shutdown(interrupted=True)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.timeout(400)
 @pytest.mark.parametrize("when", ["worker starting", "cell running"])

@@ -77,6 +77,8 @@ def init_local_worker(threads: int, parent: int | None = None) -> None:
     """A local pool worker: it dies with the sweep, leaves Ctrl-C to it (the sweep stops its workers itself:
     a terminal sends SIGINT to the whole process group), and runs ``threads`` torch threads."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):  # blocked since the spawn (LocalExecutor.submit); now ignored instead
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if parent is not None:
         _die_with_parent(parent)
     import threading
@@ -90,6 +92,20 @@ def init_local_worker(threads: int, parent: int | None = None) -> None:
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(max(1, threads))
+
+
+@contextlib.contextmanager
+def _interrupts_blocked() -> Iterator[None]:
+    """SIGINT held back in this thread (a process it starts inherits the mask), delivered when the block ends:
+    Ctrl-C pressed meanwhile is late by milliseconds, never lost. CPython starts its resource tracker so too."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class LocalExecutor:
@@ -111,7 +127,8 @@ class LocalExecutor:
                                       initargs=(self.threads, os.getpid()))
 
     def submit(self, fn: Callable[..., Any], *args: Any, gpu: bool = False) -> cf.Future:
-        return self._pool.submit(fn, *args)
+        with _interrupts_blocked():  # a worker spawned here starts with Ctrl-C blocked, until its initializer
+            return self._pool.submit(fn, *args)  # ignores it: one interrupted in its imports would break the pool
 
     def recover(self, error: BaseException) -> bool:
         """A dead worker breaks the whole pool: start a new one for the work still to do."""
@@ -214,7 +231,11 @@ def stopped_on_exit(executor: Executor) -> Iterator[Executor]:
         sigint = _ignore_interrupts()
         raise
     finally:
-        executor.shutdown(interrupted)
+        if interrupted:  # a failure to clean up must not turn Ctrl-C into a traceback and exit 1
+            with contextlib.suppress(Exception):
+                executor.shutdown(interrupted)
+        else:
+            executor.shutdown(interrupted)
         if sigint is not None:
             signal.signal(signal.SIGINT, sigint)
 
