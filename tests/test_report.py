@@ -120,7 +120,7 @@ def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):
         fake_run(tmp_path / f"density/{seed}", method="clarify", seed=seed, score=4.0, feedback=500,
                  settings={"selection": {"selector": "density"}})
     tables = {t.name: t for t in write_report(tmp_path, paper=True).tables}
-    assert set(tables) == {"table1", "table2", "table3", "table4", "table6", "cost", "status"}
+    assert set(tables) == {"table1", "claims", "table2", "table3", "table4", "table6", "cost", "status"}
     budget = tables["table2"].markdown()
     assert "| 100 |  | 10.00 ± 0.00 (paper 49.50 ± 10.16) | 30.00 ± 0.00 (paper 59.50 ± 4.67) |" in budget
     components = tables["table6"].markdown()
@@ -288,3 +288,37 @@ def test_the_cost_table_shows_mean_seconds_per_section_and_n_a_without_a_breakdo
     updates = csv_rows[("mr ε=0.5", "policy.updates_s")]
     assert (float(updates["mean"]), float(updates["std"]), updates["seeds_finished"]) == (15.0, 5.0, "2")
     assert csv_rows[("oprl ε=0.5", "total_s")]["status"] == "n/a" and csv_rows[("oprl ε=0.5", "total_s")]["mean"] == ""
+
+
+def test_the_claims_table_says_which_differences_the_seeds_resolve(tmp_path):
+    from scipy import stats
+
+    results = tmp_path / "results"
+    scores = {"clarify": [70.0, 90.0, 80.0], "mr": [10.0, 20.0, 30.0], "oprl": [85.0, 95.0, 75.0],
+              "lire": [60.0, 70.0, 65.0]}
+    for method, values in scores.items():
+        for seed, score in enumerate(values):
+            fake_run(results / f"{method}-{seed}", method=method, seed=seed, score=score)
+            if method in ("clarify", "mr"):  # hammer: one seed each, nothing to resolve
+                fake_run(results / f"hammer-{method}-{seed}", task="hammer", method=method, seed=0, score=score)
+    fake_run(results / "variant-0", method="clarify", seed=0, score=100.0,
+             settings={"selection": {"after_accept": "weighted"}})  # a variant is not the method's row
+    report = write_report(results, paper=True)
+    claims = next(t for t in report.tables if t.name == "claims")
+    lines = {tuple(c.strip() for c in line.strip("|").split("|")[:3]): line for line in claims.markdown().splitlines()}
+    welch_mr = stats.ttest_ind(scores["clarify"], scores["mr"], equal_var=False)
+    low, high = welch_mr.confidence_interval(0.95)
+    assert lines[("0.5", "dial-turn", "MR")] == (
+        f"| 0.5 | dial-turn | MR | 80.00 (3) | 20.00 (3) | +60.00 [{low:+.2f}, {high:+.2f}] | {welch_mr.pvalue:.3f} "
+        "| CLARIFY better | +63.04 |")  # the paper: 77.50 - 14.46
+    assert welch_mr.pvalue < 0.05
+    best = lines[("0.5", "dial-turn", "best baseline (oprl)")]  # oprl's 85 beats lire's 65
+    assert "| 80.00 (3) | 85.00 (3) | -5.00 [" in best and best.endswith("| not resolved | +20.17 |")
+    hammer = [line for line in claims.markdown().splitlines() if "| hammer |" in line]  # mr is its only baseline
+    assert hammer == ["| 0.5 | hammer | MR, the best baseline | 70.00 (1) | 10.00 (1) | +60.00 | - | too few seeds "
+                      "| +26.61 |"]  # seed 0 is the first run found of each
+    with open(results / "report" / "claims.csv") as f:
+        rows = list(csv.DictReader(f))
+    dial_mr = next(r for r in rows if r["task"] == "dial-turn" and r["against"] == "mr")
+    assert (float(dial_mr["difference"]), dial_mr["verdict"], int(dial_mr["clarify_seeds"])) == (
+        60.0, "CLARIFY better", 3)

@@ -23,6 +23,9 @@ from clarify.report.records import (
 )
 from clarify.report.stats import RESOLVED_P, CellStats, cell_stats, left_out_notes, mark_best, resolved_from_best
 
+GRID_FIELDS = ["table", "block", "row", "column", "mean", "std", "seeds_finished", "seeds_asked", "failed",
+               "unfinished", "status", "paper_mean", "paper_std"]
+
 
 @dataclass
 class Table:
@@ -34,6 +37,8 @@ class Table:
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     """Runs found that the table does not show, one line each (also listed under the table)."""
+    csv_fields: list[str] | None = None
+    """The CSV's columns (default: a grid table's, ``GRID_FIELDS``)."""
 
     def markdown(self) -> str:
         lines = [f"### {self.title}", ""]
@@ -48,8 +53,7 @@ class Table:
         import csv
 
         buffer = io.StringIO()
-        fields = ["table", "block", "row", "column", "mean", "std", "seeds_finished", "seeds_asked", "failed",
-                  "unfinished", "status", "paper_mean", "paper_std"]
+        fields = self.csv_fields or GRID_FIELDS
         writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
         writer.writeheader()
         for row in self.csv_rows:
@@ -131,6 +135,75 @@ def _grid_table(
 def table1(records: list[RunRecord], paper: bool) -> Table | None:
     return _grid_table("table1", "Table 1: policy performance (success rate % on Metaworld, return on DMControl; "
                        "mean of the last 5 evaluations)", records, "policy", paper, table1_reference)
+
+
+BASELINES = ("mr", "pt", "oprl", "lire", "oppo")
+"""The methods CLARIFY is compared with in the paper's Table 1 (IQL on the true reward is the ceiling, not one)."""
+
+
+def claims_table(records: list[RunRecord], paper: bool) -> Table | None:
+    """The paper's policy claim, per task and skip rate: CLARIFY's Table 1 cell against MR's and against the
+    best other baseline's, the difference with its 95 % Welch interval and p-value, and whether the seeds
+    reproduce the paper's advantage (issue 18 item 5); ``paper`` adds the paper's own difference."""
+    from scipy.stats import ttest_ind
+
+    plain = [r for r in records if not r.variant and (r.method == "clarify" or r.method in BASELINES)]
+    tasks = [t for _, t in sorted({task_order(r.task) for r in plain})]
+    budgets = {t: table_budget(plain, t) for t in tasks}
+    header = ["Skip rate", "Task", "Against", "CLARIFY", "Other", "CLARIFY − other [95 % Welch interval]",
+              "Welch p", "Seeds say", *(["Paper's difference"] if paper else [])]
+    rows, csv_rows = [], []
+    for eps in sorted({r.skip_rate for r in plain}):
+        for task in tasks:
+            cell = {m: cell_stats([r for r in plain if r.method == m and r.task == task and r.skip_rate == eps
+                                   and r.budget == budgets[task]], "policy") for m in ("clarify", *BASELINES)}
+            ours = cell["clarify"]
+            baselines = {m: mean for m in BASELINES if (mean := cell[m].mean) is not None}
+            if ours.mean is None or not baselines:
+                continue
+            best = max(baselines, key=lambda m: baselines[m])
+            against = [("mr", "MR" if best != "mr" else "MR, the best baseline")] if "mr" in baselines else []
+            against += [(best, f"best baseline ({best})")] if best != "mr" else []
+            for method, label in against:
+                other = cell[method]
+                assert other.mean is not None
+                diff = ours.mean - other.mean
+                interval, p_value, verdict = "", None, "too few seeds"
+                if len(ours.values) >= 2 and len(other.values) >= 2:
+                    if np.std(ours.values) == 0 and np.std(other.values) == 0:
+                        p_value, low, high = (0.0 if diff else 1.0), diff, diff
+                    else:
+                        test = ttest_ind(ours.values, other.values, equal_var=False)
+                        p_value = float(test.pvalue)
+                        low, high = (float(b) for b in test.confidence_interval(0.95))
+                    interval = f" [{low:+.2f}, {high:+.2f}]"
+                    verdict = ("not resolved" if p_value >= RESOLVED_P
+                               else "CLARIFY better" if diff > 0 else "CLARIFY worse")
+                reference = None
+                if paper:
+                    mine, theirs = table1_reference(eps, "clarify", task), table1_reference(eps, method, task)
+                    reference = mine[0] - theirs[0] if mine and theirs else None
+                row = [f"{eps:g}", task, label, f"{ours.mean:.2f} ({len(ours.values)})",
+                       f"{other.mean:.2f} ({len(other.values)})", f"{diff:+.2f}{interval}",
+                       "-" if p_value is None else f"{p_value:.3f}", verdict]
+                if paper:
+                    row.append("-" if reference is None else f"{reference:+.2f}")
+                rows.append(row)
+                csv_rows.append({"skip_rate": eps, "task": task, "against": method, "clarify_mean": ours.mean,
+                                 "clarify_seeds": len(ours.values), "other_mean": other.mean,
+                                 "other_seeds": len(other.values), "difference": diff, "welch_p": p_value,
+                                 "verdict": verdict, "paper_difference": reference})
+    if not rows:
+        return None
+    notes = ["CLARIFY and Other: mean of the last 5 evaluations over the finished seeds (their number in brackets), "
+             "at each task's Table 1 budget. Seeds say: the difference is resolved by Welch's t-test at "
+             f"p < {RESOLVED_P:g} (CLARIFY better / worse) or not; the paper claims CLARIFY better everywhere.",
+             *(["Paper's difference: the paper's Table 1 CLARIFY cell minus its cell of the same method."]
+               if paper else [])]
+    fields = ["skip_rate", "task", "against", "clarify_mean", "clarify_seeds", "other_mean", "other_seeds",
+              "difference", "welch_p", "verdict", "paper_difference"]
+    return Table("claims", "CLARIFY's policy advantage: reproduced by the seeds?", header, rows, csv_rows, notes,
+                 csv_fields=fields)
 
 
 def table3(records: list[RunRecord], paper: bool) -> Table | None:
