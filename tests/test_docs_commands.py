@@ -182,16 +182,22 @@ CASES: dict[str, Case] = {
         (("sweeps/table1", "baselines"),),
         expect="Table 1: policy performance",
     ),
-    # -- README: Table 1 on coherent data (issue 18; no cell committed yet)
-    "clarify sweep --tasks dial-turn,hammer,sweep-into --methods mr,clarify,oprl,lire --seeds 0-4 "
-    "--skip-rates 0.5 --feedback 0 --profile long --source coherent --episodes 300 --out sweeps/table1-coherent": Case(
-        "dry-run", "about 10 CPU-hours; the grid is built and listed", expect="60 cells; nothing written"
+    # -- README: Table 1 on regime data (issue 18; hammer's cells being measured)
+    "clarify data generate hammer --source subskill --episodes 300 --out hammer-subskill-300.h5": Case(
+        "parse", "300 episodes are minutes; the synopsis above runs the subskill source on 6"
     ),
-    "clarify sweep --tasks dial-turn,hammer,sweep-into --methods pt,oppo,iql-gt --seeds 0-2 "
-    "--skip-rates 0.5 --feedback 0 --profile long --source coherent --episodes 300 --extend "
-    "--out sweeps/table1-coherent": Case("parse", "extends the sweep the command before starts (hours)"),
-    "clarify report results/table1-coherent --paper": Case(
-        "parse", "results/table1-coherent is committed once its first cells finish"
+    "clarify data probe hammer-subskill-300.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
+    "--out hammer-subskill.probe": Case("parse", "four long trainings (an hour); the probe synopsis above runs"),
+    "clarify sweep --tasks hammer --methods mr,oprl,lire,clarify,pt,oppo,iql-gt --seeds 0-2 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source subskill --episodes 300 --out sweeps/regime-hammer": Case(
+        "dry-run", "about 10 CPU-hours; the grid is built and listed", expect="21 cells; nothing written"
+    ),
+    "clarify sweep --tasks hammer --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source subskill --episodes 300 --extend --out sweeps/regime-hammer": Case(
+        "parse", "extends the sweep the command before starts (hours)"
+    ),
+    "clarify report results/regime-hammer --paper": Case(
+        "parse", "results/regime-hammer is committed once its first cells finish"
     ),
     # -- README: the measured CPU table (its small files are results/table-cpu, copied to sweeps/table-cpu)
     "clarify sweep --tasks dial-turn --methods mr,oprl,clarify,iql-gt --seeds 0,1,2 --skip-rates 0.5 --profile long "
