@@ -104,6 +104,24 @@ def _expected_row(model, data, camera, body_name, size):
     return (size - row if camera_up_points_down else row), body
 
 
+def test_a_rendering_metaworld_env_draws_its_shadows_at_1024_px_as_the_model_does_at_4096():
+    from clarify.tasks.envs import SHADOW_MAP_SIZE
+
+    frames = {}
+    for shadow in (None, 4096):
+        env = make_env("hammer", seed=0, render_size=160)
+        try:
+            model, _, _ = env.mujoco()
+            if shadow is not None:  # the model's own map size, before the first render makes the GL context
+                model.vis.quality.shadowsize = shadow
+            frames[shadow] = (model.vis.quality.shadowsize, env.reset(seed=0) and env.render().astype(int))
+        finally:
+            env.close()
+    assert frames[None][0] == SHADOW_MAP_SIZE == 1024 and frames[4096][0] == 4096
+    difference = np.abs(frames[None][1] - frames[4096][1])
+    assert 0 < difference.mean() < 0.5  # a different shadow map, the same picture
+
+
 @pytest.mark.parametrize("name,body", [("dial-turn", "right_l4"), ("hammer", "right_l4"), ("walker-walk", "torso")])
 def test_rendered_frame_is_not_blank_and_upright(name, body):
     size = 96

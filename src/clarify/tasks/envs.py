@@ -34,6 +34,10 @@ Goals = Literal["fixed", "fresh"]
 """Where a Metaworld reset's goal comes from (module docstring)."""
 
 
+SHADOW_MAP_SIZE = 1024
+"""Pixels a side of the shadow map of a rendering Metaworld env (the model asks 4096)."""
+
+
 class MetaworldEnv(gym.Env):
     """One Metaworld v3 task with explicit, seeded choice of the task variation."""
 
@@ -49,6 +53,10 @@ class MetaworldEnv(gym.Env):
         if render_size is not None:
             kwargs = {"render_mode": "rgb_array", "camera_name": camera, "width": render_size, "height": render_size}
         self._env = benchmark.train_classes[spec.env_id](**kwargs)
+        if render_size is not None:
+            # Metaworld's 4096-px shadow map was 40 % of a frame rendered on a CPU (0.30 s against 0.17 s at
+            # 1024 px, any frame size); at frames up to 480 px the two differ by 0.07 of 255 per pixel.
+            self._env.model.vis.quality.shadowsize = SHADOW_MAP_SIZE
         self._env.seed(seed)
         self._camera = camera
         self._variations = benchmark.train_tasks
