@@ -102,7 +102,7 @@ def quiet_server(monkeypatch):
     started = []
     monkeypatch.setattr(service, "_uvicorn", lambda *args, **kwargs: started.append(True))
     monkeypatch.setattr(service, "check_renderable", lambda *args: None)
-    monkeypatch.setattr(service, "dataset_renderer", lambda *args: fake_video)
+    monkeypatch.setattr(service, "DatasetRenderer", lambda *args: fake_video)
     return started
 
 

@@ -30,7 +30,7 @@ from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label
 from clarify.feedback.queries import sample_queries
 from clarify.label_app.store import LabelStore
-from clarify.label_app.videos import DEFAULT_SIZE, Renderer, VideoCache, dataset_renderer
+from clarify.label_app.videos import DEFAULT_SIZE, DatasetRenderer, Renderer, VideoCache
 from clarify.runs import file_digest, write_json
 from clarify.tasks import get_task
 
@@ -271,7 +271,7 @@ def open_calibration(task: str, dataset: str | Path, out: str | Path, *, segment
             results["figure"] = str(plot(results, out / "figures" / f"calibration-{labeler}.png"))
             return results
 
-        render = renderer or dataset_renderer(data, segment_length, video_size)
+        render = renderer or DatasetRenderer(data, segment_length, video_size)
         videos = VideoCache(out / VIDEOS, segment_length, video_size, render)
         return CalibrationSession(store, videos, spec.name, finish), lock
     except BaseException:

@@ -22,7 +22,7 @@ from clarify.configs import METHOD_INFO, RunConfig, from_dict, method_info
 from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label, is_answered
 from clarify.label_app.store import LabelStore, labels_arrays
-from clarify.label_app.videos import DEFAULT_SIZE, Renderer, VideoCache, dataset_renderer
+from clarify.label_app.videos import DEFAULT_SIZE, DatasetRenderer, Renderer, VideoCache
 from clarify.runs import RunDir, file_digest, save_npz
 
 TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_.~-]{16,256}")
@@ -199,7 +199,7 @@ def run_session(
             digest = run.dir.read_config()["dataset_sha256"]
             store = LabelStore(store_path(run.dir.root), "run", {"dataset_sha256": digest})
             videos = VideoCache(run.dir.root / VIDEOS, run.config.segment_length, video_size,
-                                renderer or dataset_renderer(run.dataset, run.config.segment_length, video_size))
+                                renderer or DatasetRenderer(run.dataset, run.config.segment_length, video_size))
             session = RunSession(run, store, videos, log)
             try:
                 session.start()

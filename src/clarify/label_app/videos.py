@@ -58,10 +58,6 @@ class DatasetRenderer:
         self._thread.shutdown()
 
 
-def dataset_renderer(dataset: OfflineDataset, segment_length: int, size: int = DEFAULT_SIZE) -> DatasetRenderer:
-    return DatasetRenderer(dataset, segment_length, size)
-
-
 class VideoCache:
     """``<root>/h<H>-s<size>/<start>.mp4``; renders missing videos on request, one at a time."""
 

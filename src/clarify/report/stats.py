@@ -138,10 +138,21 @@ RESOLVED_P = 0.05
 """A difference from the column's best counts as resolved by the seeds below this Welch's t p-value."""
 
 
-def resolved_from_best(values: dict[Any, list[float]]) -> set[Any]:
-    """The rows whose mean differs from the best row's by Welch's t-test at ``RESOLVED_P`` (both >= 2 seeds)."""
+def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """Welch's t-test of mean(a) - mean(b) (both >= 2 values): (p-value, 95 % interval low, high). Two sets
+    without any spread: p 0 for different means (any gap is resolved), 1 for equal ones."""
     from scipy.stats import ttest_ind
 
+    if np.std(a) == 0 and np.std(b) == 0:
+        gap = float(np.mean(a) - np.mean(b))
+        return (0.0 if gap else 1.0), gap, gap
+    test = ttest_ind(a, b, equal_var=False)
+    low, high = test.confidence_interval(0.95)
+    return float(test.pvalue), float(low), float(high)
+
+
+def resolved_from_best(values: dict[Any, list[float]]) -> set[Any]:
+    """The rows whose mean differs from the best row's by Welch's t-test at ``RESOLVED_P`` (both >= 2 seeds)."""
     means = {k: float(np.mean(v)) for k, v in values.items() if v}
     if len(means) < 2:
         return set()
@@ -150,11 +161,7 @@ def resolved_from_best(values: dict[Any, list[float]]) -> set[Any]:
     for row, mine in values.items():
         if row == best or len(mine) < 2 or len(values[best]) < 2:
             continue
-        if np.std(mine) == 0 and np.std(values[best]) == 0:
-            resolved = means[row] != means[best]  # no spread at all: any gap is resolved
-        else:
-            resolved = float(ttest_ind(values[best], mine, equal_var=False).pvalue) < RESOLVED_P
-        if resolved:
+        if welch(values[best], mine)[0] < RESOLVED_P:
             out.add(row)
     return out
 

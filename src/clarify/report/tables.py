@@ -21,7 +21,7 @@ from clarify.report.records import (
     table_budget,
     task_order,
 )
-from clarify.report.stats import RESOLVED_P, CellStats, cell_stats, left_out_notes, mark_best, resolved_from_best
+from clarify.report.stats import RESOLVED_P, CellStats, cell_stats, left_out_notes, mark_best, resolved_from_best, welch
 
 GRID_FIELDS = ["table", "block", "row", "column", "mean", "std", "seeds_finished", "seeds_asked", "failed",
                "unfinished", "status", "paper_mean", "paper_std"]
@@ -145,8 +145,6 @@ def claims_table(records: list[RunRecord], paper: bool) -> Table | None:
     """The paper's policy claim, per task and skip rate: CLARIFY's Table 1 cell against MR's and against the
     best other baseline's, the difference with its 95 % Welch interval and p-value, and whether the seeds
     reproduce the paper's advantage (issue 18 item 5); ``paper`` adds the paper's own difference."""
-    from scipy.stats import ttest_ind
-
     plain = [r for r in records if not r.variant and (r.method == "clarify" or r.method in BASELINES)]
     tasks = [t for _, t in sorted({task_order(r.task) for r in plain})]
     budgets = {t: table_budget(plain, t) for t in tasks}
@@ -162,20 +160,18 @@ def claims_table(records: list[RunRecord], paper: bool) -> Table | None:
             if ours.mean is None or not baselines:
                 continue
             best = max(baselines, key=lambda m: baselines[m])
-            against = [("mr", "MR" if best != "mr" else "MR, the best baseline")] if "mr" in baselines else []
-            against += [(best, f"best baseline ({best})")] if best != "mr" else []
+            against = []
+            if "mr" in baselines:
+                against.append(("mr", "MR" if best != "mr" else "MR, the best baseline"))
+            if best != "mr":
+                against.append((best, f"best baseline ({best})"))
             for method, label in against:
                 other = cell[method]
                 assert other.mean is not None
                 diff = ours.mean - other.mean
                 interval, p_value, verdict = "", None, "too few seeds"
                 if len(ours.values) >= 2 and len(other.values) >= 2:
-                    if np.std(ours.values) == 0 and np.std(other.values) == 0:
-                        p_value, low, high = (0.0 if diff else 1.0), diff, diff
-                    else:
-                        test = ttest_ind(ours.values, other.values, equal_var=False)
-                        p_value = float(test.pvalue)
-                        low, high = (float(b) for b in test.confidence_interval(0.95))
+                    p_value, low, high = welch(ours.values, other.values)
                     interval = f" [{low:+.2f}, {high:+.2f}]"
                     verdict = ("not resolved" if p_value >= RESOLVED_P
                                else "CLARIFY better" if diff > 0 else "CLARIFY worse")

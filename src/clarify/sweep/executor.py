@@ -231,10 +231,8 @@ def stopped_on_exit(executor: Executor) -> Iterator[Executor]:
         sigint = _ignore_interrupts()
         raise
     finally:
-        if interrupted:  # a failure to clean up must not turn Ctrl-C into a traceback and exit 1
-            with contextlib.suppress(Exception):
-                executor.shutdown(interrupted)
-        else:
+        # On Ctrl-C a failure to clean up must not turn the interrupt into a traceback and exit 1.
+        with contextlib.suppress(Exception) if interrupted else contextlib.nullcontext():
             executor.shutdown(interrupted)
         if sigint is not None:
             signal.signal(signal.SIGINT, sigint)
