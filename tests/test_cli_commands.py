@@ -229,5 +229,6 @@ def test_set_names_are_spelt_as_train_options(tmp_path, capsys):
         assert cli.main(argv) == 0
         outputs.append(capsys.readouterr().out)
     assert outputs[0] == outputs[1] == ("dial-turn/mr/eps0.5_num_updates=5/seed0\n"
-                                        "dial-turn/mr/eps0.5_num_updates=10/seed0\n2 cells; nothing written\n")
+                                        "dial-turn/mr/eps0.5_num_updates=10/seed0\n"
+                                        "2 cells (0 finished, 2 to run); nothing written\n")
     assert not (tmp_path / "s").exists()

@@ -57,11 +57,12 @@ class Case:
 SMALL_DATA = ("FILE", "{data}")
 
 
-def readme_table_rows() -> tuple[str, ...]:
-    """The rows of the tables the README says `clarify report results/table-cpu --paper` rebuilds."""
+def readme_table_rows(results: str = "table-cpu", end_marker: str = "![") -> tuple[str, ...]:
+    """The rows of the tables the README says `clarify report results/RESULTS --paper` rebuilds (up to the
+    first ``end_marker`` after that sentence)."""
     text = (REPO / "README.md").read_text()
-    start = text.index("`clarify report results/table-cpu --paper`")
-    end = text.index("![", start)
+    start = text.index(f"`clarify report results/{results} --paper`")
+    end = text.index(end_marker, start)
     rows = [line for line in text[start:end].splitlines() if line.startswith("| ") and not line.startswith("| Skip")]
     return tuple(rows)
 
@@ -137,7 +138,7 @@ CASES: dict[str, Case] = {
         (("T1,T2", "dial-turn,hammer"), ("M1,M2", "mr,clarify"), ("P", "smoke"),
          ("section.name=v1,v2", "reward.epochs=1,2"), ("table1|table2|table3|ablations", "table3"),
          ("local|ray", "ray"), ("ADDR", "127.0.0.1:6379"), ("SWEEP_DIR", "synopsis-sweep")),
-        expect="48 cells; nothing written",  # 2 tasks x 2 methods x 3 seeds x 2 skip rates x 2 epochs
+        expect="48 cells (",  # 2 tasks x 2 methods x 3 seeds x 2 skip rates x 2 epochs
     ),
     "clarify report DIR [--paper] [--out DIR]": Case(
         "run",
@@ -170,11 +171,11 @@ CASES: dict[str, Case] = {
     # -- README: the paper's tables on a cluster -----------------------------------------------------
     "clarify sweep --preset table3 --profile paper --backend ray --ray-address ADDR --out sweeps/table3": Case(
         "dry-run", "needs a Ray cluster and GPU-days; the grid is built and listed", (("ADDR", "127.0.0.1:6379"),),
-        expect="cells; nothing written",
+        expect="to run); nothing written",
     ),
     "clarify sweep --preset table1 --profile paper --backend ray --ray-address ADDR --out sweeps/table1": Case(
         "dry-run", "needs a Ray cluster and GPU-days; the grid is built and listed", (("ADDR", "127.0.0.1:6379"),),
-        expect="cells; nothing written",
+        expect="to run); nothing written",
     ),
     "clarify report sweeps/table1 --paper": Case(
         "run",
@@ -190,7 +191,7 @@ CASES: dict[str, Case] = {
     "--out hammer-subskill.probe": Case("parse", "four long trainings (an hour); the probe synopsis above runs"),
     "clarify sweep --tasks hammer --methods mr,oprl,lire,clarify,pt,oppo,iql-gt --seeds 0-2 --skip-rates 0.5 "
     "--profile long --feedback 1000 --source subskill --episodes 300 --out sweeps/regime-hammer": Case(
-        "dry-run", "about 10 CPU-hours; the grid is built and listed", expect="21 cells; nothing written"
+        "dry-run", "about 10 CPU-hours; the grid is built and listed", expect="21 cells ("
     ),
     "clarify sweep --tasks hammer --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
     "--profile long --feedback 1000 --source subskill --episodes 300 --extend --out sweeps/regime-hammer": Case(
@@ -204,26 +205,27 @@ CASES: dict[str, Case] = {
     "--episodes 300 --out sweeps/table-cpu/dial-turn": Case(
         "dry-run",
         "29 minutes; dry-run against the committed sweep: it must be this grid (else 'holds another sweep')",
-        expect="12 cells; nothing written",  # 4 methods x 3 seeds
+        expect="12 cells (12 finished, 0 to run)",  # 4 methods x 3 seeds, all committed
     ),
     "clarify sweep --tasks sweep-into,hammer --methods mr,oprl,clarify,iql-gt --seeds 0,1,2 --skip-rates 0.5 "
     "--profile long --episodes 300 --out sweeps/table-cpu/sweep-into-hammer": Case(
         "dry-run",
         "74 minutes; into a new folder: the committed one was extended since by the command after the next",
         (("sweeps/table-cpu/sweep-into-hammer", "sweeps/new/sweep-into-hammer"),),
-        expect="24 cells; nothing written",  # 2 tasks x 4 methods x 3 seeds
+        expect="24 cells (0 finished, 24 to run)",  # 2 tasks x 4 methods x 3 seeds
     ),
     "clarify sweep --tasks dial-turn --methods pt,lire,oppo --seeds 0,1,2 --skip-rates 0.5 --profile long "
     "--episodes 300 --workers 1 --out sweeps/table-cpu/dial-turn-baselines": Case(
         "dry-run",
         "74 minutes; dry-run against the committed sweep: it must be this grid",
-        expect="9 cells; nothing written",  # 3 methods x 3 seeds
+        expect="9 cells (6 finished, 3 to run)",  # 3 methods x 3 seeds; OPPO's re-run lies in oppo-rerun/
     ),
     "clarify sweep --tasks sweep-into,hammer --methods pt,lire,oppo --seeds 0,1,2 --skip-rates 0.5 --profile long "
     "--episodes 300 --extend --out sweeps/table-cpu/sweep-into-hammer": Case(
         "dry-run",
         "hours; dry-run against the committed (extended) sweep: the grid plus its extension",
-        expect="42 cells; nothing written",  # the 24 before and these 18
+        # the 24 and these 18; OPPO's 6 lie in oppo-rerun/, hammer's lire seed 2 never finished
+        expect="42 cells (35 finished, 7 to run)",
     ),
     "clarify report sweeps/table-cpu --paper": Case(
         "run",

@@ -6,6 +6,7 @@ import dataclasses
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -295,7 +296,7 @@ def test_extend_adds_cells_and_refuses_to_move_stored_ones(tmp_path, capsys):
     assert "use another --out, the same grid, or --extend" in capsys.readouterr().err
     assert main([*more, "--dry-run", "--extend"]) == 0
     listed = capsys.readouterr().out.splitlines()
-    assert listed[-1] == "4 cells; nothing written"
+    assert listed[-1] == "4 cells (0 finished, 4 to run); nothing written"
     assert {"dial-turn/mr/eps0.5/seed0", "dial-turn/iql-gt/eps0.5/seed0", "dial-turn/oprl/eps0.5/seed1"} <= set(listed)
     assert (tmp_path / SWEEP_FILE).read_text() == before
 
@@ -326,6 +327,9 @@ def test_an_extended_sweep_runs_only_the_new_cells(tmp_path, capsys):
     first = summaries(out)
     assert list(first) == ["dial-turn/mr/eps0.5/seed0"]
     capsys.readouterr()
+    assert main([*options, "--methods", "oprl", "--extend", "--dry-run"]) == 0
+    assert capsys.readouterr().out.splitlines()[-2:] == [
+        "dial-turn/oprl/eps0.5/seed0", "2 cells (1 finished, 1 to run); nothing written"]
     assert main([*options, "--methods", "oprl", "--extend"]) == 0
     printed = capsys.readouterr().out
     assert "(1 finished before, 1 to run) " in printed and "[extended by 1 cell(s)]" in printed
@@ -337,6 +341,20 @@ def test_an_extended_sweep_runs_only_the_new_cells(tmp_path, capsys):
     assert main(["report", str(out)]) == 0
     table = (out / "report" / "table1.md").read_text()
     assert "| 0.5 | mr |" in table and "| 0.5 | oprl |" in table
+
+    # A new machine: the small files committed under results/ (no checkpoints, no dataset) are finished cells.
+    copy = tmp_path / "copied"
+    copy.mkdir()
+    shutil.copy2(out / SWEEP_FILE, copy / SWEEP_FILE)
+    for cell in after:
+        (copy / cell).mkdir(parents=True)
+        for name in ("config.json", "summary.json", "metrics.jsonl", "labels.npz"):
+            shutil.copy2(out / cell / name, copy / cell / name)
+    capsys.readouterr()
+    assert main([*options[:-1], str(copy), "--methods", "oprl", "--extend", "--dry-run"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "dial-turn/mr/eps0.5/seed0 (finished)", "dial-turn/oprl/eps0.5/seed0 (finished)",
+        "2 cells (2 finished, 0 to run); nothing written"]
 
 
 def test_cells_run_seed_major_across_datasets(tmp_path):
@@ -624,6 +642,10 @@ def test_a_cell_with_a_broken_summary_is_failed_not_skipped_as_finished(tmp_path
     cell = fake_run(tmp_path / "dial-turn/mr/eps0.5/seed0", method="mr", seed=0)
     summary = cell / "summary.json"
     summary.write_text(summary.read_text()[:50])  # cut by hand: the pipeline's writes are atomic
+    assert main([*argv, "--dry-run"]) == 0  # the sweep would start, and fail this cell
+    listed, last = capsys.readouterr().out.splitlines()
+    assert listed.startswith(f"dial-turn/mr/eps0.5/seed0 (fails: {summary}: not valid JSON (")
+    assert last == "1 cells (0 finished, 1 to run); nothing written"
     assert main(argv) == 1
     out = capsys.readouterr().out
     assert f"  failed dial-turn/mr/eps0.5/seed0: {summary}: not valid JSON (" in out
