@@ -120,7 +120,8 @@ def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):
         fake_run(tmp_path / f"density/{seed}", method="clarify", seed=seed, score=4.0, feedback=500,
                  settings={"selection": {"selector": "density"}})
     tables = {t.name: t for t in write_report(tmp_path, paper=True).tables}
-    assert set(tables) == {"table1", "claims", "table2", "table3", "table4", "table6", "cost", "status"}
+    assert set(tables) == {"table1", "claims", "table2", "table3", "answered", "reward", "table4", "table6", "cost",
+                           "status"}
     budget = tables["table2"].markdown()
     assert "| 100 |  | 10.00 ± 0.00 (paper 49.50 ± 10.16) | 30.00 ± 0.00 (paper 59.50 ± 4.67) |" in budget
     components = tables["table6"].markdown()
@@ -322,3 +323,30 @@ def test_the_claims_table_says_which_differences_the_seeds_resolve(tmp_path):
     dial_mr = next(r for r in rows if r["task"] == "dial-turn" and r["against"] == "mr")
     assert (float(dial_mr["difference"]), dial_mr["verdict"], int(dial_mr["clarify_seeds"])) == (
         60.0, "CLARIFY better", 3)
+
+
+def test_answered_and_reward_tables_show_each_method_and_variant_with_labels(tmp_path):
+    results = tmp_path / "results"
+    for seed, (clarity, accuracy) in enumerate([(0.7, 0.95), (0.8, 0.97)]):
+        run = fake_run(results / f"clarify-{seed}", method="clarify", seed=seed, clarity=clarity)
+        summary = json.loads((run / "summary.json").read_text())
+        summary["reward"]["pair_accuracy"] = accuracy
+        (run / "summary.json").write_text(json.dumps(summary))
+    fake_run(results / "weighted-0", method="clarify", seed=0, clarity=0.6,
+             settings={"selection": {"after_accept": "weighted"}})
+    fake_run(results / "iql-gt-0", method="iql-gt", seed=0)  # no labels, no reward model: in neither table
+    oppo = fake_run(results / "oppo-0", method="oppo", seed=0, clarity=0.4)
+    summary = json.loads((oppo / "summary.json").read_text())
+    summary["reward"] = {"pair_accuracy": None, "return_spearman": None}  # as OPPO's runs write it
+    (oppo / "summary.json").write_text(json.dumps(summary))
+    report = write_report(results)
+    answered = next(t for t in report.tables if t.name == "answered").markdown()
+    reward = next(t for t in report.tables if t.name == "reward").markdown()
+    # fake_run answers int(100 x clarity) of the smoke profile's 100 labels
+    assert row(answered, "clarify")[0].startswith("**75.0 ± 5.0 [")
+    assert row(answered, "clarify (after_accept=weighted)")[0] == "_60.0 (1/2 seeds)_"
+    assert row(answered, "oppo")[0] == "40.0 (1/2 seeds)"
+    assert row(reward, "clarify")[0].startswith("**96.0% ± 1.0% [")
+    assert row(reward, "clarify (after_accept=weighted)")[0] == "_90.0% (1/2 seeds)_"
+    assert "| oppo |" not in reward and "| iql-gt |" not in answered and "| iql-gt |" not in reward
+    assert (results / "report" / "reward.csv").is_file() and (results / "report" / "answered.csv").is_file()

@@ -717,7 +717,8 @@ def cmd_sweep(args: SweepArgs) -> int:
 @dataclass
 class ReportArgs:
     """The paper's tables (Markdown, CSV), a claims table (CLARIFY against MR and the best baseline, with the
-    seeds' 95 % Welch interval) and figures from a sweep or run directories."""
+    seeds' 95 % Welch interval), answered labels and reward accuracy per method, and figures from a sweep or
+    run directories."""
 
     sweep_dir: Annotated[str, tyro.conf.Positional, _named("DIR")]
     """A sweep directory or any folder holding run directories."""

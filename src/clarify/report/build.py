@@ -9,7 +9,18 @@ from clarify.report.ablations import table4, table6
 from clarify.report.figures import plot_sweep
 from clarify.report.probes import probe_table
 from clarify.report.records import collect_runs
-from clarify.report.tables import Table, claims_table, cost_table, human_table, status_table, table1, table2, table3
+from clarify.report.tables import (
+    Table,
+    answered_table,
+    claims_table,
+    cost_table,
+    human_table,
+    reward_table,
+    status_table,
+    table1,
+    table2,
+    table3,
+)
 from clarify.runs import atomic_write, os_error
 
 
@@ -34,7 +45,7 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
     records, _ = collect_runs(root, skip=(out,))
-    builds = (table1, claims_table, table2, table3, table4, table6, cost_table)
+    builds = (table1, claims_table, table2, table3, answered_table, reward_table, table4, table6, cost_table)
     tables = [t for build in builds if (t := build(records, paper)) is not None]
     if (human := human_table(records)) is not None:
         tables.append(human)

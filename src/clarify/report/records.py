@@ -49,12 +49,17 @@ class RunRecord:
     """Label of the settings that set this run apart from the method's other runs ("" = the profile's defaults)."""
 
     def value(self, key: str) -> float | None:
+        """policy: last-5-evaluation mean; clarity: % of labels answered; answered: clear labels;
+        pair_accuracy: % of held-out pairs the final reward model orders as the true return does."""
         if self.summary is None:
             return None
         if key == "policy":
             return number(self.summary.get("policy", {}).get("last5_mean"))
-        ratio = number(self.summary.get("labels", {}).get("clarity_ratio"))
-        return None if ratio is None else 100.0 * ratio
+        if key == "answered":
+            return number(self.summary.get("labels", {}).get("clear"))
+        share = (self.summary.get("reward") or {}).get("pair_accuracy") if key == "pair_accuracy" else \
+            self.summary.get("labels", {}).get("clarity_ratio")
+        return None if (share := number(share)) is None else 100.0 * share
 
 
 def number(x: Any) -> float | None:

@@ -207,6 +207,25 @@ def table3(records: list[RunRecord], paper: bool) -> Table | None:
                        records, "clarity", paper, table3_reference, include_queryless=False, suffix="%")
 
 
+def _no_reference(skip: float | None, method: str, task: str) -> Reference | None:
+    return None  # the paper reports neither figure
+
+
+def answered_table(records: list[RunRecord], paper: bool) -> Table | None:
+    """The clear answers each method's reward model learnt from (issue 18.4: beside clarity and success)."""
+    return _grid_table("answered", "Answered labels (clear answers the reward model learnt from)", records,
+                       "answered", paper, _no_reference, include_queryless=False)
+
+
+def reward_table(records: list[RunRecord], paper: bool) -> Table | None:
+    """How well the final reward model orders held-out segment pairs (the run's ``summary.json["reward"]``)."""
+    finished = {r.method for r in records if r.status == "finished"}
+    scored = {r.method for r in records if r.value("pair_accuracy") is not None}
+    asking = [r for r in records if r.method in scored or r.method not in finished]  # OPPO learns no reward
+    return _grid_table("reward", "Reward model: held-out pair accuracy (% of pairs ordered as the true return)",
+                       asking, "pair_accuracy", paper, _no_reference, include_queryless=False, suffix="%")
+
+
 def table2(records: list[RunRecord], paper: bool) -> Table | None:
     """Rows budget x columns (task, method): only for (task, method, skip rate) with two or more budgets."""
     asking = [r for r in records if asks_queries(r.method, records) and not r.variant]
