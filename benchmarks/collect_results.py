@@ -2,7 +2,8 @@
 
     python benchmarks/collect_results.py SWEEP_DIR results/NAME
 
-Copies ``sweep.json``, ``cells.jsonl`` (``probe.json`` for a probe folder) and, for every finished
+Copies ``sweep.json``, ``cells.jsonl`` (``probe.json`` for a probe folder; also those of every sweep in a
+subfolder) and, for every finished
 run (a ``summary.json`` beside its ``config.json``), ``config.json``, ``summary.json``,
 ``metrics.jsonl`` and ``labels.npz``; never checkpoints, datasets or figures. Run it again as more
 cells finish: files are overwritten.
@@ -21,9 +22,12 @@ RUN_FILES = ("config.json", "summary.json", "metrics.jsonl", "labels.npz")
 def collect(sweep: Path, dest: Path) -> int:
     copied = 0
     dest.mkdir(parents=True, exist_ok=True)
-    for name in SWEEP_FILES:
-        if (sweep / name).is_file():
-            shutil.copy2(sweep / name, dest / name)
+    for name in SWEEP_FILES:  # the sweep's own, and those of sweeps (or probes) in its subfolders
+        for found in sorted(sweep.rglob(name)):
+            if "checkpoints" not in found.parts:
+                target = dest / found.relative_to(sweep)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(found, target)
     for summary in sorted(sweep.rglob("summary.json")):
         run = summary.parent
         if "checkpoints" in run.parts or not (run / "config.json").is_file():

@@ -189,16 +189,29 @@ CASES: dict[str, Case] = {
     ),
     "clarify data probe hammer-subskill-300.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
     "--out hammer-subskill.probe": Case("parse", "four long trainings (an hour); the probe synopsis above runs"),
-    "clarify sweep --tasks hammer --methods mr,oprl,lire,clarify,pt,oppo,iql-gt --seeds 0-2 --skip-rates 0.5 "
-    "--profile long --feedback 1000 --source subskill --episodes 300 --out sweeps/regime-hammer": Case(
-        "dry-run", "about 10 CPU-hours; the grid is built and listed", expect="21 cells ("
+    "clarify sweep --tasks hammer --methods mr,clarify,oprl,lire,iql-gt,oppo,pt --seeds 0-2 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source subskill --episodes 300 --out sweeps/regime-hammer/grid": Case(
+        "dry-run", "about 6 CPU-hours; into a new folder: the committed one may have been extended since",
+        (("sweeps/regime-hammer/grid", "sweeps/new/regime-hammer"),), expect="21 cells (0 finished, 21 to run)",
     ),
     "clarify sweep --tasks hammer --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
-    "--profile long --feedback 1000 --source subskill --episodes 300 --extend --out sweeps/regime-hammer": Case(
-        "parse", "extends the sweep the command before starts (hours)"
+    "--profile long --feedback 1000 --source subskill --episodes 300 --extend --out sweeps/regime-hammer/grid": Case(
+        "dry-run", "hours; against the committed cells (copied): the grid and its extension, the finished ones skipped",
+        expect=("29 cells (", "hammer/mr/eps0.5/seed0 (finished)"),
+    ),
+    "clarify sweep --tasks hammer --methods clarify --seeds 0-4 --skip-rates 0.5 --profile long --feedback 1000 "
+    "--source subskill --episodes 300 --set selection.candidates_per_query=10 "
+    "--set selection.after_accept=disagreement --out sweeps/regime-hammer/selection-authors": Case(
+        "dry-run", "about 2 CPU-hours; the grid is built and listed", expect="5 cells (",
+    ),
+    "clarify sweep --tasks hammer --methods clarify --seeds 0-4 --skip-rates 0.5 --profile long --feedback 1000 "
+    "--source subskill --episodes 300 --set selection.after_accept=weighted "
+    "--out sweeps/regime-hammer/selection-weighted": Case(
+        "dry-run", "about 2 CPU-hours; the grid is built and listed", expect="5 cells (",
     ),
     "clarify report results/regime-hammer --paper": Case(
-        "parse", "results/regime-hammer is committed once its first cells finish"
+        "run", "the committed cells; it must print every row of the README's regime tables",
+        expect=readme_table_rows("regime-hammer", "<!-- end of regime-hammer tables -->"),
     ),
     # -- README: the measured CPU table (its small files are results/table-cpu, copied to sweeps/table-cpu)
     "clarify sweep --tasks dial-turn --methods mr,oprl,clarify,iql-gt --seeds 0,1,2 --skip-rates 0.5 --profile long "
@@ -350,6 +363,8 @@ def workspace(tmp_path_factory):
     """The folder every command runs in: the committed sweeps under the names the README gives them."""
     root = tmp_path_factory.mktemp("docs")
     shutil.copytree(REPO / "results" / "table-cpu", root / "sweeps" / "table-cpu")
+    shutil.copytree(REPO / "results" / "regime-hammer", root / "sweeps" / "regime-hammer")
+    shutil.copytree(REPO / "results" / "regime-hammer", root / "results" / "regime-hammer")
     shutil.copytree(REPO / "results" / "baselines", root / "baselines")
     write_lire_dir(root / "lire", "dial-turn", n=1_500)
     return root

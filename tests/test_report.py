@@ -108,6 +108,23 @@ def test_sweep_cells_missing_failed_and_unfinished_are_shown_as_such(tmp_path, c
     assert (tmp_path / "tables" / "table1.md").is_file() and not (tmp_path / "report").exists()
 
 
+def test_sweeps_in_subfolders_show_their_missing_cells(tmp_path, capsys):
+    """results/NAME holds several sweeps side by side (a grid and its variants): each one's cells count."""
+    for folder, methods in (("grid", "mr,clarify"), ("variant", "oprl")):
+        grid = build_grid(tasks="dial-turn", methods=methods, seeds="0,1", skip_rates="0.5", profile="smoke")
+        (tmp_path / folder).mkdir()
+        check_or_write_sweep_file(tmp_path / folder, grid, ["test"])
+    fake_run(tmp_path / "grid/dial-turn/mr/eps0.5/seed0", method="mr", seed=0, score=40.0)
+    fake_run(tmp_path / "variant/dial-turn/oprl/eps0.5/seed1", method="oprl", seed=1, score=60.0)
+    assert main(["report", str(tmp_path)]) == 0
+    table1 = capsys.readouterr().out.split("### Table 3")[0]
+    assert row(table1, "mr") == ["_40.00 (1/2 seeds)_"]
+    assert row(table1, "oprl") == ["**60.00 (1/2 seeds)**"]
+    assert row(table1, "clarify") == ["missing"]
+    runs = (tmp_path / "report" / "report.md").read_text().split("### Runs")[1]
+    assert "| finished | 2 |" in runs and "| missing | 4 |" in runs  # grid: mr seed 1, clarify 0 and 1; oprl seed 0
+
+
 def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):
     for seed in (0, 1):
         for budget, mr, clarify in ((100, 10.0, 30.0), (500, 20.0, 60.0)):

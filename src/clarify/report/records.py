@@ -132,39 +132,48 @@ def _read_run_dir(path: Path) -> RunRecord | None:
 
 
 def collect_runs(root: str | Path, skip: tuple[Path, ...] = ()) -> tuple[list[RunRecord], dict | None]:
-    """Every run under ``root`` (a sweep's cells first, in its order) and the sweep's payload, if any."""
+    """Every run under ``root`` (each sweep's cells first, in its order; a sweep may lie in a subfolder, as
+    ``results/`` holds several) and the payload of the sweep at ``root``, if any. A cell a sweep asked for
+    that has no run directory yet is a "missing" record."""
     root = Path(root)
     if not root.is_dir():
         raise ClarifyError(f"{root}: not a directory")
-    sweep = load_grid(root)
     records: list[RunRecord] = []
     seen: set[Path] = set()
-    if sweep is not None:
-        for cell in sweep["cells"]:
-            path = (root / cell["path"]).resolve()
-            record = _read_run_dir(path) if path.is_dir() else None
-            if record is None:
-                config = cell_config(cell)
-                record = _record_from_config(path, config, "missing") if config else None
-            if record is not None:
-                records.append(record)
-                seen.add(path)
-    skipped = {p.resolve() for p in skip} | {data_folder(root).resolve()}
+    skipped = {p.resolve() for p in skip}
     markers = {"config.json", "summary.json", error_file(root).name}
+    found: list[RunRecord] = []  # run directories found by walking, after every sweep's cells
     for folder, subdirs, files in os.walk(root):
         here = Path(folder).resolve()
+        if "sweep.json" in files and not markers & set(files):
+            skipped.add(data_folder(here).resolve())
+            records += _sweep_cells(here, load_grid(here), seen)
         subdirs[:] = sorted(d for d in subdirs if not d.startswith(".") and (here / d).resolve() not in skipped)
         if markers & set(files):
             subdirs[:] = []  # a run directory: its checkpoints/ and figures/ hold no runs
-            if here not in seen:
-                record = _read_run_dir(here)
-                if record is not None:
-                    records.append(record)
-                    seen.add(here)
+            if here not in seen and (record := _read_run_dir(here)) is not None:
+                found.append(record)
+                seen.add(here)
+    records += found
     if not records:
         raise ClarifyError(f"{root}: no run directories found (no config.json or summary.json below it)")
     _label_variants(records)
-    return records, sweep
+    return records, load_grid(root)
+
+
+def _sweep_cells(root: Path, sweep: dict | None, seen: set[Path]) -> list[RunRecord]:
+    """The records of a sweep's cells, in its order (their run directories, or "missing" ones)."""
+    records = []
+    for cell in (sweep or {}).get("cells", []):
+        path = (root / cell["path"]).resolve()
+        record = _read_run_dir(path) if path.is_dir() else None
+        if record is None:
+            config = cell_config(cell)
+            record = _record_from_config(path, config, "missing") if config else None
+        if record is not None and path not in seen:
+            records.append(record)
+            seen.add(path)
+    return records
 
 
 def _label_variants(records: list[RunRecord]) -> None:
