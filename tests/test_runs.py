@@ -689,3 +689,26 @@ def test_plot_run_survives_a_partial_last_line_and_odd_records(tmp_path):
     assert sorted(p.name for p in written) == ["feedback.png", "policy_curve.png"]
     assert all(p.stat().st_size > 0 for p in written)
     no_temp_files(run.root)
+
+
+def test_a_directory_lock_removes_the_temp_files_a_killed_writer_left_and_keeps_a_live_ones(tmp_path):
+    # A writer killed mid-write (SIGKILL: no clean-up runs) leaves its temp file under its own pid.
+    script = ("import sys, time; from clarify.runs import atomic_write; "
+              "atomic_write(sys.argv[1], lambda tmp: (tmp.write_text('half'), print(tmp, flush=True), time.sleep(60)))")
+    run = RunDir(tmp_path / "run")
+    (run.root / "videos").mkdir(parents=True)
+    writer = subprocess.Popen([sys.executable, "-c", script, str(run.root / "videos" / "7.mp4")],
+                              stdout=subprocess.PIPE, text=True)
+    assert writer.stdout is not None
+    left = Path(writer.stdout.readline().strip())
+    os.kill(writer.pid, signal.SIGKILL)
+    writer.wait()
+    live = runs.temp_path(run.root / "checkpoints" / "loop.pt")  # this process's: a write in progress
+    live.parent.mkdir()
+    live.write_text("in progress")
+    other = run.root / ".notes.tmp"  # not a name temp_path makes: not ours to remove
+    other.write_text("keep")
+    assert left.is_file() and left.name.startswith(".7.") and left.suffix == ".mp4"
+    with run.lock():
+        assert not left.exists() and live.is_file() and other.is_file()
+    assert sorted(p.name for p in (run.root / "videos").iterdir()) == []

@@ -5,7 +5,8 @@ figures/, tensorboard/, and ``.lock`` while a process owns it.
 
 Every file the project writes goes through :func:`atomic_write` (a temp file in the same directory,
 fsynced, then renamed), so a reader or a resumed run never sees half a file and a failure leaves no
-``.tmp`` behind. Every checkpoint is read with :func:`load_torch`, which refuses anything but plain
+``.tmp`` behind (a SIGKILL does: the next process to lock the directory removes it). Every checkpoint
+is read with :func:`load_torch`, which refuses anything but plain
 tensors and containers: a file we read can never run code. OS errors a user can cause (a full disk,
 an unwritable or mistyped path) become one-line :class:`ClarifyError` messages naming the path.
 
@@ -55,6 +56,33 @@ def temp_path(path: PathLike) -> Path:
     path = Path(path)
     stem = path.name[: -len(path.suffix)] if path.suffix else path.name
     return path.with_name(f".{stem}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
+_TEMP_NAME = re.compile(r"^\..+\.(\d+)-[0-9a-f]{8}\.tmp(\.[^.]+)?$")
+
+
+def remove_stale_temps(root: PathLike) -> list[Path]:
+    """Remove the temp files (:func:`temp_path` names) under ``root`` whose writer is no longer running: what
+    a SIGKILL leaves (:func:`atomic_write` cleans up after every other failure). Returns those removed."""
+    removed = []
+    for path in Path(root).rglob(".*.tmp*"):
+        match = _TEMP_NAME.match(path.name)
+        if match is None or not path.is_file() or _pid_alive(int(match.group(1))):
+            continue
+        with contextlib.suppress(OSError):
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -410,7 +438,8 @@ class RunLock:
 
     The lock file records the holder's pid, host, command line and start time, so a second process
     is told who is in the way. A lock left by a killed process is free (the kernel drops a dead
-    process's flocks) and is simply taken over. The lock file is removed on release.
+    process's flocks) and is simply taken over, and a directory's lock removes the temp files that dead
+    writers left in it (:func:`remove_stale_temps`). The lock file is removed on release.
     """
 
     def __init__(self, path: PathLike, *, directory: bool = True):
@@ -467,6 +496,8 @@ class RunLock:
             self._close(fd)
             raise os_error(self.lock_file, error) from None
         self._fd = fd
+        if self.directory:  # we are its only writer now: a killed earlier writer's temp files are litter
+            remove_stale_temps(self.path)
         return self
 
     def wait(self, poll_s: float = 1.0) -> Self:
