@@ -15,15 +15,12 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, Union
 
 import tyro
 
 from clarify.configs import PROFILES, ProfileName, RunConfig, ScriptedSource, resolve, with_segment_length
 from clarify.errors import ClarifyError, one_line
-
-if TYPE_CHECKING:
-    from clarify.sweep.grid import Cell
 
 Device = Literal["cpu", "cuda"]
 
@@ -657,20 +654,9 @@ def _set_option(text: str) -> str:
     return name.replace("-", "_") + equals + values
 
 
-def _dry_run_state(root: Path, cell: Cell) -> str:
-    """"finished" for a cell ``clarify sweep`` would skip, "fails: WHY" for one it would record as failed."""
-    from clarify.sweep.run import finished_before
-
-    if not root.is_dir():
-        return ""
-    try:
-        return "finished" if finished_before(root, cell) else ""
-    except ClarifyError as problem:
-        return f"fails: {problem}"
-
-
 def cmd_sweep(args: SweepArgs) -> int:
     from clarify.sweep import build_grid, check_sweep_dir, run_sweep
+    from clarify.sweep.run import prior_state
 
     grid = build_grid(
         tasks=args.tasks,
@@ -692,11 +678,12 @@ def cmd_sweep(args: SweepArgs) -> int:
         grid = check_sweep_dir(root, grid, args.extend, backend=args.backend, workers=args.workers,
                                cpus_per_cell=args.cpus_per_cell, gpus_per_cell=args.gpus_per_cell)
         # What a real call would skip (e.g. cells copied back from results/ onto a new machine) or record as
-        # failed without running (a folder holding another run), as run_sweep decides.
-        states = {c.path: _dry_run_state(root, c) for c in grid.cells}
+        # failed without running (a folder holding another run).
+        states = {c.path: prior_state(root, c) if root.is_dir() else (False, None) for c in grid.cells}
         print("\n".join([*(f"note: {n}" for n in grid.notes),
-                         *(f"{path} ({state})" if state else path for path, state in states.items())]))
-        finished = sum(state == "finished" for state in states.values())
+                         *(f"{path} (finished)" if done else f"{path} (fails: {problem})" if problem else path
+                           for path, (done, problem) in states.items())]))
+        finished = sum(done for done, _ in states.values())
         print(f"{len(grid.cells)} cells ({finished} finished, {len(grid.cells) - finished} to run); nothing written")
         return 0
     result = run_sweep(

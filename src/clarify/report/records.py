@@ -55,11 +55,14 @@ class RunRecord:
             return None
         if key == "policy":
             return number(self.summary.get("policy", {}).get("last5_mean"))
+        labels = self.summary.get("labels", {})
         if key == "answered":
-            return number(self.summary.get("labels", {}).get("clear"))
-        share = (self.summary.get("reward") or {}).get("pair_accuracy") if key == "pair_accuracy" else \
-            self.summary.get("labels", {}).get("clarity_ratio")
-        return None if (share := number(share)) is None else 100.0 * share
+            return number(labels.get("clear"))
+        if key == "pair_accuracy":
+            share = number((self.summary.get("reward") or {}).get("pair_accuracy"))
+        else:
+            share = number(labels.get("clarity_ratio"))
+        return None if share is None else 100.0 * share
 
 
 def number(x: Any) -> float | None:
@@ -143,11 +146,14 @@ def collect_runs(root: str | Path, skip: tuple[Path, ...] = ()) -> tuple[list[Ru
     skipped = {p.resolve() for p in skip}
     markers = {"config.json", "summary.json", error_file(root).name}
     found: list[RunRecord] = []  # run directories found by walking, after every sweep's cells
+    top: dict | None = None
     for folder, subdirs, files in os.walk(root):
         here = Path(folder).resolve()
         if "sweep.json" in files and not markers & set(files):
             skipped.add(data_folder(here).resolve())
-            records += _sweep_cells(here, load_grid(here), seen)
+            sweep = load_grid(here)
+            top = sweep if here == root.resolve() else top
+            records += _sweep_cells(here, sweep, seen)
         subdirs[:] = sorted(d for d in subdirs if not d.startswith(".") and (here / d).resolve() not in skipped)
         if markers & set(files):
             subdirs[:] = []  # a run directory: its checkpoints/ and figures/ hold no runs
@@ -158,7 +164,7 @@ def collect_runs(root: str | Path, skip: tuple[Path, ...] = ()) -> tuple[list[Ru
     if not records:
         raise ClarifyError(f"{root}: no run directories found (no config.json or summary.json below it)")
     _label_variants(records)
-    return records, load_grid(root)
+    return records, top
 
 
 def _sweep_cells(root: Path, sweep: dict | None, seen: set[Path]) -> list[RunRecord]:

@@ -91,6 +91,15 @@ def _probe_writable(root: Path) -> None:
             folder.rmdir()
 
 
+def prior_state(root: Path, cell: Cell) -> tuple[bool, str | None]:
+    """What a sweep finds of ``cell`` before running it: (finished, None) or (False, why it fails at once: a
+    directory holding another run, a spoilt file). ``run_sweep`` and ``--dry-run`` decide alike."""
+    try:
+        return finished_before(root, cell), None
+    except ClarifyError as problem:
+        return False, str(problem)
+
+
 def finished_before(root: Path, cell: Cell) -> bool:
     """Whether the cell's run directory holds its finished run (``pipeline.Run`` answers, as it would when the
     cell ran); a directory holding another run or a spoilt file is its ClarifyError."""
@@ -135,12 +144,11 @@ def run_sweep(
 
         skipped, todo, failed = [], [], {}
         for cell in grid.cells:
-            try:
-                done = finished_before(root, cell)
-            except ClarifyError as problem:
-                failed[cell.path] = str(problem)
-                record_failure(root / cell.path, cell.to_dict(), str(problem))
-                log_cell(root, cell=cell.path, status="failed", error=str(problem))
+            done, problem = prior_state(root, cell)
+            if problem is not None:
+                failed[cell.path] = problem
+                record_failure(root / cell.path, cell.to_dict(), problem)
+                log_cell(root, cell=cell.path, status="failed", error=problem)
                 continue
             if done:
                 skipped.append(cell.path)
