@@ -12,7 +12,7 @@ from clarify.cli import main
 from clarify.configs import as_dict, resolve
 from clarify.errors import ClarifyError
 from clarify.report import collect_runs, write_report
-from clarify.sweep import ERROR_FILE, build_grid, check_or_write_sweep_file
+from clarify.sweep import ERROR_FILE, build_grid, check_or_write_sweep_file, extend_grid
 
 
 def fake_run(root: Path, task="dial-turn", method="mr", seed=0, skip=0.5, score=50.0, clarity=0.5, feedback=None,
@@ -123,6 +123,30 @@ def test_sweeps_in_subfolders_show_their_missing_cells(tmp_path, capsys):
     assert row(table1, "clarify") == ["missing"]
     runs = (tmp_path / "report" / "report.md").read_text().split("### Runs")[1]
     assert "| finished | 2 |" in runs and "| missing | 4 |" in runs  # grid: mr seed 1, clarify 0 and 1; oprl seed 0
+
+
+def test_a_sweep_row_counts_the_seeds_its_sweep_asked_for_not_the_tables_most(tmp_path, capsys):
+    """Issue 18's grid asks 3 seeds of some methods and, by an extension, 5 of others: a row whose 3 seeds
+    are all in is whole, one with 2 of its 3 is not; loose run directories keep the table's largest count."""
+    grid = build_grid(tasks="dial-turn", methods="mr,oppo", seeds="0-2", skip_rates="0.5", profile="smoke")
+    (tmp_path / "grid").mkdir()
+    check_or_write_sweep_file(tmp_path / "grid", grid, ["test"])
+    more = build_grid(tasks="dial-turn", methods="mr", seeds="3-4", skip_rates="0.5", profile="smoke")
+    check_or_write_sweep_file(tmp_path / "grid", extend_grid(tmp_path / "grid", more), ["test"], extend=True)
+    for seed in range(5):
+        fake_run(tmp_path / f"grid/dial-turn/mr/eps0.5/seed{seed}", method="mr", seed=seed, score=40.0)
+    for seed in range(2):
+        fake_run(tmp_path / f"grid/dial-turn/oppo/eps0.5/seed{seed}", method="oppo", seed=seed, score=10.0)
+    for seed in range(2):  # loose runs: nothing says how many seeds were asked
+        fake_run(tmp_path / f"loose/pt-{seed}", method="pt", seed=seed, score=20.0)
+    assert main(["report", str(tmp_path)]) == 0
+    table1 = capsys.readouterr().out.split("### Table 3")[0]
+    assert row(table1, "mr") == ["**40.00 ± 0.00 [40.00, 40.00]**"]
+    assert row(table1, "oppo") == ["10.00 ± 0.00 [10.00, 10.00] (2/3 seeds) ↓"]  # no spread: resolved below mr
+    assert row(table1, "pt") == ["_20.00 ± 0.00 [20.00, 20.00] (2/5 seeds)_ ↓"]
+    with open(tmp_path / "report" / "table1.csv") as f:
+        asked = {r["row"]: int(r["seeds_asked"]) for r in csv.DictReader(f)}
+    assert (asked["mr"], asked["oppo"], asked["pt"]) == (5, 3, 5)
 
 
 def test_budget_and_ablation_tables_appear_when_the_runs_are_there(tmp_path):

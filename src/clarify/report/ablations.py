@@ -39,7 +39,7 @@ def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool
             stats = cells[(v, t)]
             csv_rows.append({"table": name, "block": 0.5, "row": label(v), "column": t, "mean": stats.mean,
                              "std": stats.std, "seeds_finished": len(stats.values),
-                             "seeds_asked": max(asked, stats.seeds),
+                             "seeds_asked": stats.asked(asked),
                              "failed": stats.failed, "unfinished": stats.unfinished, "status": stats.status,
                              "paper_mean": ref[0] if ref else None, "paper_std": ref[1] if ref else None})
         rows.append(row)

@@ -47,6 +47,8 @@ class RunRecord:
     dataset_sha256: str | None = None
     variant: str = ""
     """Label of the settings that set this run apart from the method's other runs ("" = the profile's defaults)."""
+    swept: bool = False
+    """A sweep's cell list names this run: its sweep asked for this seed."""
 
     def value(self, key: str) -> float | None:
         """policy: last-5-evaluation mean; clarity: % of labels answered; answered: clear labels;
@@ -177,6 +179,7 @@ def _sweep_cells(root: Path, sweep: dict | None, seen: set[Path]) -> list[RunRec
             config = cell_config(cell)
             record = _record_from_config(path, config, "missing") if config else None
         if record is not None and path not in seen:
+            record.swept = True
             records.append(record)
             seen.add(path)
     return records

@@ -33,6 +33,14 @@ class CellStats:
     """Finished runs without this value (e.g. a policy that was never evaluated)."""
     left_out: list[tuple[RunRecord, RunRecord]] = field(default_factory=list)
     """(run left out, run shown instead) for each run whose seed another run of the cell already has."""
+    swept: bool = False
+    """Every seed of the cell is a sweep's cell: the sweep's count is what was asked."""
+
+    def asked(self, table_seeds: int) -> int:
+        """Seeds asked for this cell: its sweep's own count (a grid may ask 5 seeds of one method and 3 of
+        another, as issue 18's Table 1 does), else the most any cell of the table has (loose run
+        directories say nothing of what was asked)."""
+        return self.seeds if self.swept else max(table_seeds, self.seeds)
 
     @property
     def mean(self) -> float | None:
@@ -61,14 +69,14 @@ class CellStats:
             return "failed"
         return "unfinished" if self.unfinished else "missing"
 
-    def text(self, digits: int, asked: int, suffix: str = "", interval: bool = False) -> str:
+    def text(self, digits: int, table_seeds: int, suffix: str = "", interval: bool = False) -> str:
         if not self.values:
             if self.no_value:
                 return f"n/a ({self.no_value} finished without a value)"
             if self.failed:
-                return f"failed ({self.failed}/{max(asked, self.seeds)})"
+                return f"failed ({self.failed}/{self.asked(table_seeds)})"
             if self.unfinished:
-                return f"unfinished ({self.unfinished}/{max(asked, self.seeds)})"
+                return f"unfinished ({self.unfinished}/{self.asked(table_seeds)})"
             return "missing"
         body = f"{self.mean:.{digits}f}{suffix}"
         if len(self.values) > 1:
@@ -78,10 +86,10 @@ class CellStats:
                 body += f" [{bounds[0]:.{digits}f}, {bounds[1]:.{digits}f}]"
         return body
 
-    def note(self, asked: int) -> str:
+    def note(self, table_seeds: int) -> str:
         notes = []
-        if len(self.values) < asked and self.values:
-            notes.append(f"{len(self.values)}/{asked} seeds")
+        if len(self.values) < self.asked(table_seeds) and self.values:
+            notes.append(f"{len(self.values)}/{self.asked(table_seeds)} seeds")
         if self.values and self.failed:
             notes.append(f"{self.failed} failed")
         if self.datasets > 1:
@@ -105,7 +113,7 @@ def cell_stats(records: list[RunRecord], key: str) -> CellStats:
         unfinished=sum(r.status == "unfinished" for r in chosen),
         datasets=len({r.dataset_sha256 for r in records if r.status == "finished" and r.dataset_sha256}),
         no_value=sum(r.status == "finished" and r.value(key) is None for r in chosen),
-        left_out=left_out,
+        left_out=left_out, swept=bool(chosen) and all(r.swept for r in chosen),
     )
 
 

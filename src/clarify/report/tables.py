@@ -102,7 +102,7 @@ def _grid_table(
                 reference = paper_value(skip, mv[0], t) if paper and not mv[1] else None
                 csv_rows.append({"table": name, "block": "-" if skip is None else skip, "row": row_label(*mv),
                                  "column": t, "mean": stats.mean, "std": stats.std,
-                                 "seeds_finished": len(stats.values), "seeds_asked": max(asked, stats.seeds),
+                                 "seeds_finished": len(stats.values), "seeds_asked": stats.asked(asked),
                                  "failed": stats.failed, "unfinished": stats.unfinished, "status": stats.status,
                                  "paper_mean": reference[0] if reference else None,
                                  "paper_std": reference[1] if reference else None})
@@ -253,7 +253,7 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
             row.append(text)
             csv_rows.append({"table": "table2", "block": column[0], "row": budget, "column": f"{column[1]} {column[2]}",
                              "mean": stats.mean, "std": stats.std, "seeds_finished": len(stats.values),
-                             "seeds_asked": max(asked, stats.seeds), "failed": stats.failed,
+                             "seeds_asked": stats.asked(asked), "failed": stats.failed,
                              "unfinished": stats.unfinished, "status": stats.status,
                              "paper_mean": reference[0] if reference else None,
                              "paper_std": reference[1] if reference else None})
