@@ -24,8 +24,8 @@ def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool
     tasks = [t for _, t in sorted({task_order(r.task) for r in runs})]
     cells = {(v, t): cell_stats([r for r in runs if axis(r) == v and r.task == t], "policy")
              for v in values for t in tasks}
-    asked = max(c.seeds for c in cells.values())
-    texts = {k: c.text(2, asked) + c.note(asked) for k, c in cells.items()}
+    table_seeds = max(c.seeds for c in cells.values())
+    texts = {k: c.text(2, table_seeds) + c.note(table_seeds) for k, c in cells.items()}
     for t in tasks:
         means = {v: m for v in values if (m := cells[(v, t)].mean) is not None}
         for v, text in mark_best({v: texts[(v, t)] for v in means}, means).items():
@@ -39,7 +39,7 @@ def _ablation_table(name: str, title: str, records: list[RunRecord], paper: bool
             stats = cells[(v, t)]
             csv_rows.append({"table": name, "block": 0.5, "row": label(v), "column": t, "mean": stats.mean,
                              "std": stats.std, "seeds_finished": len(stats.values),
-                             "seeds_asked": stats.asked(asked),
+                             "seeds_asked": stats.asked(table_seeds),
                              "failed": stats.failed, "unfinished": stats.unfinished, "status": stats.status,
                              "paper_mean": ref[0] if ref else None, "paper_std": ref[1] if ref else None})
         rows.append(row)

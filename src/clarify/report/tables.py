@@ -92,17 +92,17 @@ def _grid_table(
         cells = {(mv, t): cell_stats([r for r in group if (r.method, r.variant) == mv and r.task == t], key)
                  for mv in row_keys for t in tasks}
         shown += cells.values()
-        asked = max((c.seeds for c in cells.values()), default=0)
+        table_seeds = max((c.seeds for c in cells.values()), default=0)
         texts = {}
         for mv in row_keys:
             for t in tasks:
                 stats = cells[(mv, t)]
-                text = stats.text(digits, asked, suffix, interval=True) + stats.note(asked)
+                text = stats.text(digits, table_seeds, suffix, interval=True) + stats.note(table_seeds)
                 texts[(mv, t)] = text
                 reference = paper_value(skip, mv[0], t) if paper and not mv[1] else None
                 csv_rows.append({"table": name, "block": "-" if skip is None else skip, "row": row_label(*mv),
                                  "column": t, "mean": stats.mean, "std": stats.std,
-                                 "seeds_finished": len(stats.values), "seeds_asked": stats.asked(asked),
+                                 "seeds_finished": len(stats.values), "seeds_asked": stats.asked(table_seeds),
                                  "failed": stats.failed, "unfinished": stats.unfinished, "status": stats.status,
                                  "paper_mean": reference[0] if reference else None,
                                  "paper_std": reference[1] if reference else None})
@@ -239,13 +239,13 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
     rows, csv_rows = [], []
     cells = {(b, c): cell_stats([r for r in asking if (r.skip_rate, r.task, r.method) == c and r.budget == b], "policy")
              for b in budgets for c in columns}
-    asked = max(c.seeds for c in cells.values())
+    table_seeds = max(c.seeds for c in cells.values())
     referenced: set[str] = set()  # methods whose paper numbers the table prints
     for budget in budgets:
         row = [str(budget), ""]
         for column in columns:
             stats = cells[(budget, column)]
-            text = stats.text(2, asked) + stats.note(asked)
+            text = stats.text(2, table_seeds) + stats.note(table_seeds)
             reference = table2_reference(*column, budget) if paper else None
             if reference:
                 text += beside(reference)
@@ -253,7 +253,7 @@ def table2(records: list[RunRecord], paper: bool) -> Table | None:
             row.append(text)
             csv_rows.append({"table": "table2", "block": column[0], "row": budget, "column": f"{column[1]} {column[2]}",
                              "mean": stats.mean, "std": stats.std, "seeds_finished": len(stats.values),
-                             "seeds_asked": stats.asked(asked), "failed": stats.failed,
+                             "seeds_asked": stats.asked(table_seeds), "failed": stats.failed,
                              "unfinished": stats.unfinished, "status": stats.status,
                              "paper_mean": reference[0] if reference else None,
                              "paper_std": reference[1] if reference else None})
