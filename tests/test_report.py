@@ -317,19 +317,37 @@ def test_the_cost_table_shows_mean_seconds_per_section_and_n_a_without_a_breakdo
     assert main(["report", str(tmp_path)]) == 0
     markdown = capsys.readouterr().out.split("### Cost per run (seconds)")[1].split("###")[0]
     header = [c.strip() for c in markdown.strip().splitlines()[0].strip("|").split("|")]
-    assert header == ["Task", "Method", "Skip rate", "Labels", "Seeds", "Load", "Selection", "Teacher", "Encoder",
-                      "Reward", "Diagnostics", "Relabel", "Compile", "Updates", "Evaluation", "Total"]
+    assert header == ["Task", "Method", "Skip rate", "Labels", "Seeds", "Matmul", "Load", "Selection", "Teacher",
+                      "Encoder", "Reward", "Diagnostics", "Relabel", "Compile", "Updates", "Evaluation", "Total"]
     # Load 1, selection 2, teacher 0.5, encoder, reward 3, diagnostics 1, relabel 0.25, compile 0, updates, evaluation
-    assert row(markdown, "mr") == ["0.5", "100", "2/2", "1.00", "2.00", "0.50", "0.00", "3.00", "1.00", "0.25",
+    assert row(markdown, "mr") == ["0.5", "100", "2/2", "-", "1.00", "2.00", "0.50", "0.00", "3.00", "1.00", "0.25",
                                    "0.00", "15.0", "5.00", "28.1"]  # total: (22.1 + 34.1) / 2
-    assert row(markdown, "clarify")[2:5] == ["2/3 (1 resumed)", "1.00", "2.00"]  # seed 2 has not finished
-    assert row(markdown, "clarify")[6] == "30.0"
-    assert row(markdown, "oprl")[2:] == ["0/1", *["n/a"] * 11]
+    assert row(markdown, "clarify")[2:6] == ["2/3 (1 resumed)", "-", "1.00", "2.00"]  # seed 2 has not finished
+    assert row(markdown, "clarify")[7] == "30.0"
+    assert row(markdown, "oprl")[2:] == ["0/1", "-", *["n/a"] * 11]
     with open(tmp_path / "report" / "cost.csv") as f:
         csv_rows = {(r["row"], r["column"]): r for r in csv.DictReader(f)}
     updates = csv_rows[("mr ε=0.5", "policy.updates_s")]
     assert (float(updates["mean"]), float(updates["std"]), updates["seeds_finished"]) == (15.0, 5.0, "2")
     assert csv_rows[("oprl ε=0.5", "total_s")]["status"] == "n/a" and csv_rows[("oprl ε=0.5", "total_s")]["mean"] == ""
+
+
+def test_a_cell_whose_seeds_ran_different_matmul_precisions_says_so(tmp_path, capsys):
+    precisions = [{"policy_matmul": "float32", "encoder_matmul": None}] * 2 + [{"policy_matmul": "bfloat16"}]
+    for seed, precision in enumerate(precisions):
+        run = fake_run(tmp_path / f"lire-{seed}", method="lire", seed=seed, score=50.0 + seed)
+        _edit(run / "summary.json", lambda s, p=precision: s.update(precision=p))
+        run = fake_run(tmp_path / f"mr-{seed}", method="mr", seed=seed, score=20.0 + seed)
+        _edit(run / "summary.json", lambda s: s.update(precision={"policy_matmul": "float32"}))
+    assert main(["report", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    table1 = out.split("### Table 1")[1].split("###")[0]
+    assert "[48.52, 53.48] (2 precisions)" in row(table1, "lire")[0]
+    assert "precisions" not in row(table1, "mr")[0]
+    assert "N precisions: the cell's seeds ran their hidden-layer matmuls in different dtypes" in table1
+    cost = out.split("### Cost per run (seconds)")[1].split("###")[0]
+    assert row(cost, "lire")[3] == "bfloat16 ×1, float32 ×2"
+    assert row(cost, "mr")[3] == "float32"
 
 
 def test_the_claims_table_says_which_differences_the_seeds_resolve(tmp_path):

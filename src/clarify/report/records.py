@@ -50,6 +50,16 @@ class RunRecord:
     swept: bool = False
     """A sweep's cell list names this run: its sweep asked for this seed."""
 
+    @property
+    def matmul(self) -> str | None:
+        """The hidden-layer matmul dtypes the run resolved (``summary.json["precision"]``), e.g. "float32" or
+        "bfloat16 / bfloat16" (policy / encoder); None for a run that recorded none (OPPO, an older summary)."""
+        precision = (self.summary or {}).get("precision")
+        if not isinstance(precision, dict):
+            return None
+        parts = [str(precision[k]) for k in ("policy_matmul", "encoder_matmul") if precision.get(k)]
+        return " / ".join(parts) or None
+
     def value(self, key: str) -> float | None:
         """policy: last-5-evaluation mean; clarity: % of labels answered; answered: clear labels;
         pair_accuracy: % of held-out pairs the final reward model orders as the true return does."""

@@ -35,6 +35,8 @@ class CellStats:
     """(run left out, run shown instead) for each run whose seed another run of the cell already has."""
     swept: bool = False
     """Every seed of the cell is a sweep's cell: the sweep's count is what was asked."""
+    matmuls: tuple[str, ...] = ()
+    """Distinct matmul precisions its finished seeds resolved (``RunRecord.matmul``; > 1: mixed)."""
 
     def asked(self, table_seeds: int) -> int:
         """Seeds asked for this cell: its sweep's own count (a grid may ask 5 seeds of one method and 3 of
@@ -94,6 +96,8 @@ class CellStats:
             notes.append(f"{self.failed} failed")
         if self.datasets > 1:
             notes.append(f"{self.datasets} datasets")
+        if len(self.matmuls) > 1:
+            notes.append(f"{len(self.matmuls)} precisions")
         return f" ({'; '.join(notes)})" if notes else ""
 
 
@@ -114,6 +118,7 @@ def cell_stats(records: list[RunRecord], key: str) -> CellStats:
         datasets=len({r.dataset_sha256 for r in records if r.status == "finished" and r.dataset_sha256}),
         no_value=sum(r.status == "finished" and r.value(key) is None for r in chosen),
         left_out=left_out, swept=bool(chosen) and all(r.swept for r in chosen),
+        matmuls=tuple(sorted({m for r in chosen if r.status == "finished" and (m := r.matmul) is not None})),
     )
 
 

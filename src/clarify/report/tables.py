@@ -126,6 +126,10 @@ def _grid_table(
     off = [f"{t} {b} (paper {paper_budget(t)})" for t, b in budgets.items() if b is not None and b != paper_budget(t)]
     if off:
         notes.append("Feedback budgets: " + ", ".join(off) + ".")
+    if any(len(stats.matmuls) > 1 for stats in shown):
+        notes.append("N precisions: the cell's seeds ran their hidden-layer matmuls in different dtypes (`auto` "
+                     "is bf16 on a CPU with native bf16 dot products, fp32 elsewhere); the cost table's Matmul "
+                     "column counts them.")
     elsewhere = sum(r.budget != budgets[r.task] for r in asking)
     if elsewhere:
         notes.append(f"Not in this table: {elsewhere} run(s) at other budgets (Table 2 compares budgets).")
@@ -284,6 +288,17 @@ def _seconds_text(seconds: float) -> str:
     return f"{seconds:.2f}" if seconds < 10 else f"{seconds:.1f}" if seconds < 100 else f"{seconds:.0f}"
 
 
+def _matmul_text(finished: list[RunRecord]) -> str:
+    """The matmul precisions of a cost row's finished seeds: one name, or each with its count when they differ."""
+    counts: dict[str, int] = {}
+    for record in finished:
+        if record.matmul is not None:
+            counts[record.matmul] = counts.get(record.matmul, 0) + 1
+    if len(counts) <= 1:
+        return next(iter(counts), "-")
+    return ", ".join(f"{name} ×{n}" for name, n in sorted(counts.items()))
+
+
 def cost_table(records: list[RunRecord], paper: bool = False) -> Table | None:
     """Where each cell's time went: mean seconds per section over its finished seeds (``summary.json["cost"]``)."""
     groups: dict[tuple, list[RunRecord]] = {}
@@ -294,7 +309,7 @@ def cost_table(records: list[RunRecord], paper: bool = False) -> Table | None:
         groups.setdefault(key, []).append(record)
     if not groups:
         return None
-    header = ["Task", "Method", "Skip rate", "Labels", "Seeds", *(name for name, _ in COST_COLUMNS)]
+    header = ["Task", "Method", "Skip rate", "Labels", "Seeds", "Matmul", *(name for name, _ in COST_COLUMNS)]
     rows, csv_rows = [], []
     for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], -1.0 if k[3] is None else k[3], k[4] or 0)):
         (_, task), (_, method), variant, skip, budget = key
@@ -308,7 +323,8 @@ def cost_table(records: list[RunRecord], paper: bool = False) -> Table | None:
         resumed = sum(bool((r.summary or {}).get("cost", {}).get("resumed")) for r in measured)
         seeds = f"{len(measured)}/{len(by_seed)}" + (f" ({resumed} resumed)" if resumed else "")
         label = row_label(method, variant)
-        row = [task, label, "-" if skip is None else f"{skip:g}", "-" if budget is None else str(budget), seeds]
+        row = [task, label, "-" if skip is None else f"{skip:g}", "-" if budget is None else str(budget), seeds,
+               _matmul_text(finished)]
         for _, field_name in COST_COLUMNS:
             values = [v for r in measured if (v := _cost_seconds(r, field_name)) is not None]
             mean = float(np.mean(values)) if values else None
@@ -322,7 +338,8 @@ def cost_table(records: list[RunRecord], paper: bool = False) -> Table | None:
         rows.append(row)
     notes = ["Mean wall-clock seconds over the finished seeds that recorded a breakdown (Seeds: those / seeds "
              "found); n/a: none did (a summary from before the breakdown, or no finished run). Rounds: all label "
-             "rounds together. A resumed run counts its last process only. docs/performance.md says what each "
+             "rounds together. A resumed run counts its last process only. Matmul: the hidden-layer matmul dtype "
+             "each seed resolved (policy / encoder; `-`: none recorded). docs/performance.md says what each "
              "section holds."]
     return Table("cost", "Cost per run (seconds)", header, rows, csv_rows, notes)
 
