@@ -209,6 +209,11 @@ CASES: dict[str, Case] = {
     "--out sweeps/regime-hammer/selection-weighted": Case(
         "dry-run", "about 2 CPU-hours; the grid is built and listed", expect="5 cells (",
     ),
+    "clarify sweep --tasks hammer --methods clarify --seeds 0-4 --skip-rates 0.5 --profile long --feedback 1000 "
+    "--source subskill --episodes 300 --set iql.matmul_precision=bfloat16 --set encoder.bf16=on "
+    "--out sweeps/regime-hammer/clarify-bf16": Case(
+        "dry-run", "about 35 CPU-minutes on a CPU with native bf16; the grid is built and listed", expect="5 cells (",
+    ),
     "clarify report results/regime-hammer --paper": Case(
         "run", "the committed cells; it must print every row of the README's regime tables",
         expect=readme_table_rows("regime-hammer", "<!-- end of regime-hammer tables -->"),
