@@ -4,6 +4,7 @@ real-human table and the runs' states (the ablation Tables 4 and 6 are in ``abla
 from __future__ import annotations
 
 import io
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -290,10 +291,7 @@ def _seconds_text(seconds: float) -> str:
 
 def _matmul_text(finished: list[RunRecord]) -> str:
     """The matmul precisions of a cost row's finished seeds: one name, or each with its count when they differ."""
-    counts: dict[str, int] = {}
-    for record in finished:
-        if record.matmul is not None:
-            counts[record.matmul] = counts.get(record.matmul, 0) + 1
+    counts = Counter(matmul for record in finished if (matmul := record.matmul) is not None)
     if len(counts) <= 1:
         return next(iter(counts), "-")
     return ", ".join(f"{name} ×{n}" for name, n in sorted(counts.items()))
