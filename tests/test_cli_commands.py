@@ -21,6 +21,9 @@ COMMANDS = [
      {"task": "dial-turn", "source": "coherent", "quality": 1.0, "episodes": 6, "seed": 1, "out": "f.h5"}),
     (["data", "generate", "--source", "sac", "--steps", "20000", "--device", "cuda", "--out", "f.h5", "walker-walk"],
      cli.cmd_data_generate, {"task": "walker-walk", "source": "sac", "steps": 20000, "device": "cuda"}),
+    (["data", "generate", "sweep-into", "--source", "sac", "--quality", "1.0", "--prefix-of", "big.h5",
+      "--out", "f.h5"],
+     cli.cmd_data_generate, {"task": "sweep-into", "source": "sac", "quality": 1.0, "prefix_of": "big.h5"}),
     (["data", "import-lire", "buffers", "--task", "dial-turn", "--quality", "0.01", "--out", "f.h5"],
      cli.cmd_data_import_lire, {"directory": "buffers", "task": "dial-turn", "quality": 0.01, "out": "f.h5"}),
     (["data", "info", "--json", "f.h5"], cli.cmd_data_info, {"file": "f.h5", "json": True}),
@@ -105,6 +108,8 @@ def test_every_command_is_covered():
         (["data", "generate", "dial-turn", "--out", "f.h5", "--source", "lire"],
          "invalid choice 'lire' for argument '--source'. "
          "Expected one of ('scripted', 'coherent', 'subskill', 'wrong-goal', 'sac')."),
+        (["data", "generate", "sweep-into", "--prefix-of", "big.h5", "--out", "f.h5"],
+         "--prefix_of cuts a SAC file's runs; it needs --source sac, got --source scripted"),
         (["label", "serve", "--run", "r", "--port", "x"],
          "Error parsing --port: invalid literal for int() with base 10: 'x'"),
         (["data", "probe", "f.h5", "--workers", "two"],

@@ -86,6 +86,12 @@ CASES: dict[str, Case] = {
              ("FILE", "sac.h5")),
         )
     ),
+    "clarify data generate TASK --source sac [--quality Q] [--steps N] --prefix_of SAC_FILE --out FILE": Case(
+        "parse",
+        "needs a SAC file (an hour of training); the cut itself is tests/test_sac.py's "
+        "test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps",
+        (("TASK", "sweep-into"), ("Q", "1.0"), ("N", "100000"), ("SAC_FILE", "sweep-into-sac.h5"), ("FILE", "q1.h5")),
+    ),
     "clarify data import-lire DIR --task TASK [--quality Q] --out FILE": Case(
         "run",
         "three small fake LiRE buffers of 1,500 transitions; quality 0.01 keeps 1,000 of each",

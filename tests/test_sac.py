@@ -231,3 +231,26 @@ def test_a_second_generation_of_the_same_file_is_refused(tmp_path):
     with RunLock(out, directory=False), pytest.raises(ClarifyError, match="in use"):
         sac.generate_sac_file("cheetah-run", out, steps=10, progress=False, settings=tiny("cheetah-run"))
     assert not out.exists()
+
+
+def test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps(short_metaworld):
+    """LiRE's quality q is each run's first q x 100,000 steps: cutting a longer file must give what a
+    generation with fewer steps gives, field for field (130 steps: a cut inside an episode)."""
+    settings = tiny("dial-turn")
+    long = sac.generate_sac("dial-turn", steps=250, seed=3, progress=False, settings=settings)
+    short = sac.generate_sac("dial-turn", steps=130, seed=3, progress=False, settings=settings)
+    cut = sac.prefix_of_runs(long, 130)
+    for key in ("observations", "next_observations", "actions", "rewards", "terminals", "timeouts", "success",
+                "qpos", "qvel", "variation"):
+        np.testing.assert_array_equal(getattr(cut, key), getattr(short, key), err_msg=key)
+    assert (cut.source, cut.quality, cut.seed, cut.task) == ("sac", short.quality, 3, "dial-turn")
+    assert cut.timeouts.reshape(3, 130)[:, -1].all()  # each run ends with a truncation
+
+
+def test_a_cut_is_refused_beyond_the_runs_or_on_a_file_without_runs(short_metaworld):
+    long = sac.generate_sac("dial-turn", steps=120, seed=0, progress=False, settings=tiny("dial-turn"))
+    with pytest.raises(ClarifyError, match=r"steps must be in \[1, 120\] \(the file's steps per run\), got 121"):
+        sac.prefix_of_runs(long, 121)
+    scripted = dataclasses.replace(long, source="scripted")
+    with pytest.raises(ClarifyError, match="only a SAC file has runs to cut \\(its source is 'scripted'\\)"):
+        sac.prefix_of_runs(scripted, 60)

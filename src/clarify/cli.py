@@ -15,12 +15,15 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
 import tyro
 
 from clarify.configs import PROFILES, ProfileName, RunConfig, ScriptedSource, resolve, with_segment_length
 from clarify.errors import ClarifyError, one_line
+
+if TYPE_CHECKING:
+    from clarify.data.dataset import OfflineDataset
 
 Device = Literal["cpu", "cuda"]
 
@@ -118,12 +121,33 @@ class DataGenerateArgs:
     """sac: env steps per SAC seed (e.g. 20000 for a small run)."""
     device: Device = "cpu"
     """sac: device of the SAC updates."""
+    prefix_of: Annotated[str | None, _named("SAC_FILE")] = None
+    """sac: cut SAC_FILE's runs to the first --quality x 100,000 (or --steps) steps each instead of training:
+    the file a generation with those steps makes on SAC_FILE's machine (docs/datasets.md)."""
     seed: Annotated[int, _named("S")] = 0
     """Seed."""
     workers: Annotated[int, _named("N")] = 2
     """Parallel worker processes."""
     json: bool = False
     """Print the dataset summary as one JSON object."""
+
+
+def _cut_sac_file(args: DataGenerateArgs, prefix_of: str, task: str, out: Path) -> OfflineDataset:
+    from clarify.data.io import check_writable, load_dataset, save_dataset
+    from clarify.data.sac import prefix_of_runs, resolve_steps
+    from clarify.tasks import get_task
+
+    if args.source != "sac":
+        raise ClarifyError(f"--prefix_of cuts a SAC file's runs; it needs --source sac, got --source {args.source}")
+    if Path(prefix_of).resolve() == out.resolve():
+        raise ClarifyError(f"--out {out} is the --prefix_of file itself; write the cut to another file")
+    source = load_dataset(prefix_of)
+    if source.task != task:
+        raise ClarifyError(f"--prefix_of {prefix_of} holds task {source.task!r}, not {task!r}")
+    out = check_writable(out)
+    dataset = prefix_of_runs(source, resolve_steps(get_task(task), args.quality, args.steps))
+    save_dataset(dataset, out)
+    return dataset
 
 
 def cmd_data_generate(args: DataGenerateArgs) -> int:
@@ -134,7 +158,9 @@ def cmd_data_generate(args: DataGenerateArgs) -> int:
     out = Path(args.out)
     if args.episodes is not None and args.episodes < 1:
         raise ClarifyError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.source == "sac":
+    if args.prefix_of is not None:
+        dataset = _cut_sac_file(args, args.prefix_of, spec.name, out)
+    elif args.source == "sac":
         from clarify.data.sac import generate_sac_file
 
         dataset = generate_sac_file(

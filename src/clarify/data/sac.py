@@ -674,6 +674,44 @@ def generate_sac_file(
     return dataset
 
 
+def prefix_of_runs(dataset: OfflineDataset, steps: int) -> OfflineDataset:
+    """The first ``steps`` transitions of each of a SAC file's runs: LiRE's quality q is the first
+    q x 100,000 steps of each 1M-step run, and SAC's first steps do not depend on how many follow
+    (tested), so this is the file ``generate_sac`` with ``steps`` makes on the machine that made
+    ``dataset``, without training again. A run cut mid-episode ends with a truncation, as there."""
+    if dataset.source != "sac":
+        raise ClarifyError(f"only a SAC file has runs to cut (its source is {dataset.source!r})")
+    n = len(dataset)
+    if n % RUNS_PER_FILE:
+        raise ClarifyError(f"a SAC file holds {RUNS_PER_FILE} runs of equal length; {n:,} transitions do not divide")
+    per_run = n // RUNS_PER_FILE
+    if not 1 <= steps <= per_run:
+        raise ClarifyError(f"steps must be in [1, {per_run:,}] (the file's steps per run), got {steps:,}")
+
+    def cut(values: np.ndarray) -> np.ndarray:
+        kept = values.reshape(RUNS_PER_FILE, per_run, *values.shape[1:])[:, :steps]
+        return np.ascontiguousarray(kept.reshape(RUNS_PER_FILE * steps, *values.shape[1:]))
+
+    timeouts = dataset.timeouts.reshape(RUNS_PER_FILE, per_run)[:, :steps].copy()
+    timeouts[:, -1] = True
+    return OfflineDataset(
+        task=dataset.task,
+        observations=cut(dataset.observations),
+        next_observations=None if dataset.next_observations is None else cut(dataset.next_observations),
+        actions=cut(dataset.actions),
+        rewards=cut(dataset.rewards),
+        terminals=cut(dataset.terminals),
+        timeouts=timeouts.reshape(-1),
+        success=None if dataset.success is None else cut(dataset.success),
+        source="sac",
+        quality=steps / STEPS_PER_QUALITY,
+        seed=dataset.seed,
+        qpos=None if dataset.qpos is None else cut(dataset.qpos),
+        qvel=None if dataset.qvel is None else cut(dataset.qvel),
+        variation=None if dataset.variation is None else cut(dataset.variation),
+    )
+
+
 def small_settings(task: str | TaskSpec, **overrides) -> SACSettings:
     """B-Pref's settings for ``task`` with some fields replaced (tests, benchmarks)."""
     return replace(sac_settings(task), **overrides)
