@@ -220,6 +220,25 @@ CASES: dict[str, Case] = {
     "--out sweeps/regime-hammer/clarify-bf16": Case(
         "dry-run", "about 35 CPU-minutes on a CPU with native bf16; the grid is built and listed", expect="5 cells (",
     ),
+    "clarify data generate sweep-into --source sac --workers 1 --out sweep-into-sac.h5": Case(
+        "parse", "trains SAC for 450,000 env steps (1.5-9.5 CPU-hours); the SAC synopsis above parses too"
+    ),
+    "clarify data generate sweep-into --source sac --quality 1.0 --prefix_of sweep-into-sac.h5 "
+    "--out sweep-into-sac-q1.h5": Case(
+        "parse", "needs the SAC file above; the cut is tests/test_sac.py's "
+        "test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps"
+    ),
+    "clarify data probe sweep-into-sac-q1.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
+    "--out sweep-into-sac-q1.probe": Case("parse", "four long trainings; the probe synopsis above runs"),
+    "clarify sweep --tasks sweep-into --methods iql-gt,mr,oprl,clarify,pt,oppo,lire --seeds 0-2 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source sac --quality 1.0 --out sweeps/regime-sweep-into": Case(
+        "dry-run", "hours; the grid is built and listed (no cell of it is committed yet)",
+        expect="21 cells (0 finished, 21 to run)",
+    ),
+    "clarify sweep --tasks sweep-into --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source sac --quality 1.0 --extend --out sweeps/regime-sweep-into": Case(
+        "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
+    ),
     "clarify report results/regime-hammer --paper": Case(
         "run", "the committed cells; it must print every row of the README's regime tables",
         expect=readme_table_rows("regime-hammer", "<!-- end of regime-hammer tables -->"),
