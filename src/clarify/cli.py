@@ -132,20 +132,19 @@ class DataGenerateArgs:
     """Print the dataset summary as one JSON object."""
 
 
-def _cut_sac_file(args: DataGenerateArgs, prefix_of: str, task: str, out: Path) -> OfflineDataset:
+def _cut_sac_file(prefix_of: str, task: str, out: Path, quality: float | None, steps: int | None) -> OfflineDataset:
+    """``--prefix_of``: each run of the SAC file ``prefix_of`` cut to the steps of ``quality``/``steps``."""
     from clarify.data.io import check_writable, load_dataset, save_dataset
     from clarify.data.sac import prefix_of_runs, resolve_steps
     from clarify.tasks import get_task
 
-    if args.source != "sac":
-        raise ClarifyError(f"--prefix_of cuts a SAC file's runs; it needs --source sac, got --source {args.source}")
     if Path(prefix_of).resolve() == out.resolve():
         raise ClarifyError(f"--out {out} is the --prefix_of file itself; write the cut to another file")
+    out = check_writable(out)
     source = load_dataset(prefix_of)
     if source.task != task:
         raise ClarifyError(f"--prefix_of {prefix_of} holds task {source.task!r}, not {task!r}")
-    out = check_writable(out)
-    dataset = prefix_of_runs(source, resolve_steps(get_task(task), args.quality, args.steps))
+    dataset = prefix_of_runs(source, resolve_steps(get_task(task), quality, steps))
     save_dataset(dataset, out)
     return dataset
 
@@ -159,7 +158,9 @@ def cmd_data_generate(args: DataGenerateArgs) -> int:
     if args.episodes is not None and args.episodes < 1:
         raise ClarifyError(f"--episodes must be >= 1, got {args.episodes}")
     if args.prefix_of is not None:
-        dataset = _cut_sac_file(args, args.prefix_of, spec.name, out)
+        if args.source != "sac":
+            raise ClarifyError(f"--prefix_of cuts a SAC file's runs; it needs --source sac, got --source {args.source}")
+        dataset = _cut_sac_file(args.prefix_of, spec.name, out, args.quality, args.steps)
     elif args.source == "sac":
         from clarify.data.sac import generate_sac_file
 

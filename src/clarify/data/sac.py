@@ -692,24 +692,12 @@ def prefix_of_runs(dataset: OfflineDataset, steps: int) -> OfflineDataset:
         kept = values.reshape(RUNS_PER_FILE, per_run, *values.shape[1:])[:, :steps]
         return np.ascontiguousarray(kept.reshape(RUNS_PER_FILE * steps, *values.shape[1:]))
 
-    timeouts = dataset.timeouts.reshape(RUNS_PER_FILE, per_run)[:, :steps].copy()
+    per_transition = ("observations", "next_observations", "actions", "rewards", "terminals", "success", "qpos",
+                      "qvel", "variation")
+    cuts: dict[str, Any] = {key: cut(values) for key in per_transition if (values := getattr(dataset, key)) is not None}
+    timeouts = cut(dataset.timeouts).reshape(RUNS_PER_FILE, steps).copy()  # never a view of the source
     timeouts[:, -1] = True
-    return OfflineDataset(
-        task=dataset.task,
-        observations=cut(dataset.observations),
-        next_observations=None if dataset.next_observations is None else cut(dataset.next_observations),
-        actions=cut(dataset.actions),
-        rewards=cut(dataset.rewards),
-        terminals=cut(dataset.terminals),
-        timeouts=timeouts.reshape(-1),
-        success=None if dataset.success is None else cut(dataset.success),
-        source="sac",
-        quality=steps / STEPS_PER_QUALITY,
-        seed=dataset.seed,
-        qpos=None if dataset.qpos is None else cut(dataset.qpos),
-        qvel=None if dataset.qvel is None else cut(dataset.qvel),
-        variation=None if dataset.variation is None else cut(dataset.variation),
-    )
+    return replace(dataset, **cuts, timeouts=timeouts.reshape(-1), quality=steps / STEPS_PER_QUALITY)
 
 
 def small_settings(task: str | TaskSpec, **overrides) -> SACSettings:
