@@ -239,6 +239,25 @@ CASES: dict[str, Case] = {
     "--profile long --feedback 1000 --source sac --quality 1.0 --extend --out sweeps/regime-sweep-into": Case(
         "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
     ),
+    "clarify data generate dial-turn --source sac --workers 1 --out dial-turn-sac.h5": Case(
+        "parse", "trains SAC for 1,050,000 env steps (3.5-22 CPU-hours); the SAC synopsis above parses too"
+    ),
+    "clarify data generate dial-turn --source sac --quality 1.0 --prefix_of dial-turn-sac.h5 "
+    "--out dial-turn-sac-q1.h5": Case(
+        "parse", "needs the SAC file above; the cut is tests/test_sac.py's "
+        "test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps"
+    ),
+    "clarify data probe dial-turn-sac-q1.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
+    "--out dial-turn-sac-q1.probe": Case("parse", "four long trainings; the probe synopsis above runs"),
+    "clarify sweep --tasks dial-turn --methods iql-gt,mr,oprl,clarify,pt,oppo,lire --seeds 0-2 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source sac --quality 1.0 --out sweeps/regime-dial-turn": Case(
+        "dry-run", "hours; the grid is built and listed (no cell of it is committed yet)",
+        expect="21 cells (0 finished, 21 to run)",
+    ),
+    "clarify sweep --tasks dial-turn --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
+    "--profile long --feedback 1000 --source sac --quality 1.0 --extend --out sweeps/regime-dial-turn": Case(
+        "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
+    ),
     "clarify report results/regime-hammer --paper": Case(
         "run", "the committed cells; it must print every row of the README's regime tables",
         expect=readme_table_rows("regime-hammer", "<!-- end of regime-hammer tables -->"),
