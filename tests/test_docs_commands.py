@@ -258,6 +258,14 @@ CASES: dict[str, Case] = {
     "--profile long --feedback 1000 --source sac --quality 1.0 --extend --out sweeps/regime-dial-turn": Case(
         "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
     ),
+    "clarify report results/regime-sweep-into --paper": Case(
+        "run", "the committed cells; it must print every row of the README's sweep-into regime tables",
+        expect=readme_table_rows("regime-sweep-into", "<!-- end of regime-sweep-into tables -->"),
+    ),
+    "clarify report results/regime-dial-turn --paper": Case(
+        "run", "the committed cells; it must print every row of the README's dial-turn regime tables",
+        expect=readme_table_rows("regime-dial-turn", "<!-- end of regime-dial-turn tables -->"),
+    ),
     "clarify report results/regime-hammer --paper": Case(
         "run", "the committed cells; it must print every row of the README's regime tables",
         expect=readme_table_rows("regime-hammer", "<!-- end of regime-hammer tables -->"),
@@ -414,6 +422,8 @@ def workspace(tmp_path_factory):
     shutil.copytree(REPO / "results" / "table-cpu", root / "sweeps" / "table-cpu")
     shutil.copytree(REPO / "results" / "regime-hammer", root / "sweeps" / "regime-hammer")
     shutil.copytree(REPO / "results" / "regime-hammer", root / "results" / "regime-hammer")
+    for regime in ("regime-sweep-into", "regime-dial-turn"):
+        shutil.copytree(REPO / "results" / regime, root / "results" / regime)
     shutil.copytree(REPO / "results" / "baselines", root / "baselines")
     write_lire_dir(root / "lire", "dial-turn", n=1_500)
     return root
