@@ -66,6 +66,33 @@ def readme_table_rows(results: str = "table-cpu", end_marker: str = "![") -> tup
     rows = [line for line in text[start:end].splitlines() if line.startswith("| ") and not line.startswith("| Skip")]
     return tuple(rows)
 
+
+def sac_regime_cases(task: str, training: str) -> dict[str, Case]:
+    """The README's block for a task whose regime file is SAC's at quality 1.0: the SAC file, its cut,
+    the probe and the grid with its extension (into a new folder; no cell is copied there)."""
+    grid = "--skip-rates 0.5 --profile long --feedback 1000 --source sac --quality 1.0"
+    return {
+        f"clarify data generate {task} --source sac --workers 1 --out {task}-sac.h5": Case(
+            "parse", f"trains SAC for {training}; the SAC synopsis above parses too"
+        ),
+        f"clarify data generate {task} --source sac --quality 1.0 --prefix_of {task}-sac.h5 "
+        f"--out {task}-sac-q1.h5": Case(
+            "parse", "needs the SAC file above; the cut is tests/test_sac.py's "
+            "test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps"
+        ),
+        f"clarify data probe {task}-sac-q1.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
+        f"--out {task}-sac-q1.probe": Case("parse", "four long trainings; the probe synopsis above runs"),
+        f"clarify sweep --tasks {task} --methods iql-gt,mr,oprl,clarify,pt,oppo,lire --seeds 0-2 {grid} "
+        f"--out sweeps/regime-{task}": Case(
+            "dry-run", "hours; the grid is built and listed (no cell of it is copied there)",
+            expect="21 cells (0 finished, 21 to run)",
+        ),
+        f"clarify sweep --tasks {task} --methods mr,oprl,lire,clarify --seeds 3-4 {grid} "
+        f"--extend --out sweeps/regime-{task}": Case(
+            "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
+        ),
+    }
+
 CASES: dict[str, Case] = {
     # -- README: Commands --------------------------------------------------------------------------
     "clarify tasks [--json]": Case("run", "instant", expect='"name": "dial-turn"'),
@@ -220,56 +247,12 @@ CASES: dict[str, Case] = {
     "--out sweeps/regime-hammer/clarify-bf16": Case(
         "dry-run", "about 35 CPU-minutes on a CPU with native bf16; the grid is built and listed", expect="5 cells (",
     ),
-    "clarify data generate sweep-into --source sac --workers 1 --out sweep-into-sac.h5": Case(
-        "parse", "trains SAC for 450,000 env steps (1.5-9.5 CPU-hours); the SAC synopsis above parses too"
-    ),
-    "clarify data generate sweep-into --source sac --quality 1.0 --prefix_of sweep-into-sac.h5 "
-    "--out sweep-into-sac-q1.h5": Case(
-        "parse", "needs the SAC file above; the cut is tests/test_sac.py's "
-        "test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps"
-    ),
-    "clarify data probe sweep-into-sac-q1.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
-    "--out sweep-into-sac-q1.probe": Case("parse", "four long trainings; the probe synopsis above runs"),
-    "clarify sweep --tasks sweep-into --methods iql-gt,mr,oprl,clarify,pt,oppo,lire --seeds 0-2 --skip-rates 0.5 "
-    "--profile long --feedback 1000 --source sac --quality 1.0 --out sweeps/regime-sweep-into": Case(
-        "dry-run", "hours; the grid is built and listed (no cell of it is committed yet)",
-        expect="21 cells (0 finished, 21 to run)",
-    ),
-    "clarify sweep --tasks sweep-into --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
-    "--profile long --feedback 1000 --source sac --quality 1.0 --extend --out sweeps/regime-sweep-into": Case(
-        "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
-    ),
-    "clarify data generate dial-turn --source sac --workers 1 --out dial-turn-sac.h5": Case(
-        "parse", "trains SAC for 1,050,000 env steps (3.5-22 CPU-hours); the SAC synopsis above parses too"
-    ),
-    "clarify data generate dial-turn --source sac --quality 1.0 --prefix_of dial-turn-sac.h5 "
-    "--out dial-turn-sac-q1.h5": Case(
-        "parse", "needs the SAC file above; the cut is tests/test_sac.py's "
-        "test_a_cut_of_a_longer_file_is_the_generation_with_fewer_steps"
-    ),
-    "clarify data probe dial-turn-sac-q1.h5 --profile long --seeds 0 --rows true,zero,bc,mr "
-    "--out dial-turn-sac-q1.probe": Case("parse", "four long trainings; the probe synopsis above runs"),
-    "clarify sweep --tasks dial-turn --methods iql-gt,mr,oprl,clarify,pt,oppo,lire --seeds 0-2 --skip-rates 0.5 "
-    "--profile long --feedback 1000 --source sac --quality 1.0 --out sweeps/regime-dial-turn": Case(
-        "dry-run", "hours; the grid is built and listed (no cell of it is committed yet)",
-        expect="21 cells (0 finished, 21 to run)",
-    ),
-    "clarify sweep --tasks dial-turn --methods mr,oprl,lire,clarify --seeds 3-4 --skip-rates 0.5 "
-    "--profile long --feedback 1000 --source sac --quality 1.0 --extend --out sweeps/regime-dial-turn": Case(
-        "dry-run", "hours; the extension is built and listed", expect="8 cells (0 finished, 8 to run)",
-    ),
-    "clarify report results/regime-sweep-into --paper": Case(
-        "run", "the committed cells; it must print every row of the README's sweep-into regime tables",
-        expect=readme_table_rows("regime-sweep-into", "<!-- end of regime-sweep-into tables -->"),
-    ),
-    "clarify report results/regime-dial-turn --paper": Case(
-        "run", "the committed cells; it must print every row of the README's dial-turn regime tables",
-        expect=readme_table_rows("regime-dial-turn", "<!-- end of regime-dial-turn tables -->"),
-    ),
-    "clarify report results/regime-hammer --paper": Case(
-        "run", "the committed cells; it must print every row of the README's regime tables",
-        expect=readme_table_rows("regime-hammer", "<!-- end of regime-hammer tables -->"),
-    ),
+    **sac_regime_cases("sweep-into", "450,000 env steps (1.5-9.5 CPU-hours)"),
+    **sac_regime_cases("dial-turn", "1,050,000 env steps (3.5-22 CPU-hours)"),
+    **{f"clarify report results/{regime} --paper": Case(
+        "run", f"the committed cells; it must print every row of the README's {regime} tables",
+        expect=readme_table_rows(regime, f"<!-- end of {regime} tables -->"),
+    ) for regime in ("regime-sweep-into", "regime-dial-turn", "regime-hammer")},
     # -- README: the measured CPU table (its small files are results/table-cpu, copied to sweeps/table-cpu)
     "clarify sweep --tasks dial-turn --methods mr,oprl,clarify,iql-gt --seeds 0,1,2 --skip-rates 0.5 --profile long "
     "--episodes 300 --out sweeps/table-cpu/dial-turn": Case(
