@@ -67,6 +67,10 @@ def readme_table_rows(results: str = "table-cpu", end_marker: str = "![") -> tup
     return tuple(rows)
 
 
+REGIME_RESULTS = ("regime-sweep-into", "regime-dial-turn", "regime-hammer")
+"""The regime grids whose committed cells the README's tables are rendered from."""
+
+
 def sac_regime_cases(task: str, training: str) -> dict[str, Case]:
     """The README's block for a task whose regime file is SAC's at quality 1.0: the SAC file, its cut,
     the probe and the grid with its extension (into a new folder; no cell is copied there)."""
@@ -252,7 +256,7 @@ CASES: dict[str, Case] = {
     **{f"clarify report results/{regime} --paper": Case(
         "run", f"the committed cells; it must print every row of the README's {regime} tables",
         expect=readme_table_rows(regime, f"<!-- end of {regime} tables -->"),
-    ) for regime in ("regime-sweep-into", "regime-dial-turn", "regime-hammer")},
+    ) for regime in REGIME_RESULTS},
     # -- README: the measured CPU table (its small files are results/table-cpu, copied to sweeps/table-cpu)
     "clarify sweep --tasks dial-turn --methods mr,oprl,clarify,iql-gt --seeds 0,1,2 --skip-rates 0.5 --profile long "
     "--episodes 300 --out sweeps/table-cpu/dial-turn": Case(
@@ -404,8 +408,7 @@ def workspace(tmp_path_factory):
     root = tmp_path_factory.mktemp("docs")
     shutil.copytree(REPO / "results" / "table-cpu", root / "sweeps" / "table-cpu")
     shutil.copytree(REPO / "results" / "regime-hammer", root / "sweeps" / "regime-hammer")
-    shutil.copytree(REPO / "results" / "regime-hammer", root / "results" / "regime-hammer")
-    for regime in ("regime-sweep-into", "regime-dial-turn"):
+    for regime in REGIME_RESULTS:
         shutil.copytree(REPO / "results" / regime, root / "results" / regime)
     shutil.copytree(REPO / "results" / "baselines", root / "baselines")
     write_lire_dir(root / "lire", "dial-turn", n=1_500)
