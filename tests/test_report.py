@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 from pathlib import Path
 
 import pytest
@@ -409,3 +410,19 @@ def test_answered_and_reward_tables_show_each_method_and_variant_with_labels(tmp
     assert row(reward, "clarify (after_accept=weighted)")[0] == "_90.0% (1/2 seeds)_"
     assert "| oppo |" not in reward and "| iql-gt |" not in answered and "| iql-gt |" not in reward
     assert (results / "report" / "reward.csv").is_file() and (results / "report" / "answered.csv").is_file()
+
+
+def test_welch_against_a_set_without_spread_is_computed_without_a_precision_warning():
+    """Two seeds with the same clarity (every pair MR's, PT's and OPPO's teachers share) are exact: the
+    report must not print scipy's catastrophic-cancellation warning, and the test rests on the other set."""
+    from scipy import stats
+
+    from clarify.report.stats import welch
+
+    spread, constant = [0.659, 0.747], [0.5, 0.5]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        p_value, low, high = welch(spread, constant)
+    half_width = stats.t.ppf(0.975, 1) * stats.sem(spread)
+    assert p_value == pytest.approx(stats.ttest_1samp(spread, 0.5).pvalue)
+    assert (low, high) == pytest.approx((0.703 - 0.5 - half_width, 0.703 - 0.5 + half_width))

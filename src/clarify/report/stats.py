@@ -9,6 +9,7 @@ failed and unfinished cells are shown as such, never as zero.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -159,7 +160,11 @@ def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
     if np.std(a) == 0 and np.std(b) == 0:
         gap = float(np.mean(a) - np.mean(b))
         return (0.0 if gap else 1.0), gap, gap
-    test = ttest_ind(a, b, equal_var=False)
+    with warnings.catch_warnings():
+        # One set without spread (two seeds with the same clarity) is exact, not a loss of precision;
+        # Welch's t then rests on the other set's variance alone, which scipy computes correctly.
+        warnings.filterwarnings("ignore", "Precision loss occurred in moment calculation", RuntimeWarning)
+        test = ttest_ind(a, b, equal_var=False)
     low, high = test.confidence_interval(0.95)
     return float(test.pvalue), float(low), float(high)
 
