@@ -196,6 +196,22 @@ def test_the_paper_mr_column_of_the_budget_table_comes_with_its_caveat(tmp_path,
     assert "| 1000 |  | 30.00 (paper 77.50 ± 3.01) |" in budget_table and caveat not in budget_table
 
 
+@pytest.mark.parametrize("where", ["a run", "a sweep", "the runs' folder", "above the runs' folder"])
+def test_report_refuses_an_out_folder_that_holds_a_run_a_sweep_or_the_runs(tmp_path, capsys, where):
+    root = tmp_path / "runs"
+    run = fake_run(root / "mr" / "seed0")
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "sweep" / "sweep.json").write_text("{}")
+    out, held = {"a run": (run, "config.json"), "a sweep": (tmp_path / "sweep", "sweep.json"),
+                 "the runs' folder": (root, None), "above the runs' folder": (tmp_path, None)}[where]
+    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    assert main(["report", str(root), "--out", str(out)]) == 2
+    expected = (f"--out {out} holds {held} (a run's, sweep's or probe's folder); write the report into another folder"
+                if held else f"--out {out} holds {root}, whose runs the report reads; write it into another folder")
+    assert capsys.readouterr().err == f"clarify: error: {expected}\n"
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+
+
 def test_report_refuses_a_folder_without_runs(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ClarifyError, match="no run directories found"):

@@ -243,6 +243,7 @@ def _cuda_here() -> bool:
         (["--workers", "0"], "--workers must be >= 1, got 0"),
         (["--cpus-per-cell", "0"], "--cpus-per-cell must be > 0, got 0.0"),
         (["--out-under-a-file"], "{out}: {file} is not a directory"),
+        (["--out-a-run"], "--out {out} holds a run (config.json), not a sweep; choose another folder"),
     ],
 )
 def test_a_dry_run_makes_every_check_of_a_real_run(tmp_path, capsys, options, message):
@@ -251,13 +252,20 @@ def test_a_dry_run_makes_every_check_of_a_real_run(tmp_path, capsys, options, me
     if options == ["--out-under-a-file"]:
         (tmp_path / "file").write_text("")
         out, options = tmp_path / "file" / "sweep", []
+    if options == ["--out-a-run"]:  # a run directory given as the sweep's folder: its files stay as they were
+        out.mkdir()
+        (out / "config.json").write_text("{}")
+        options = []
     message = message.format(out=out, file=tmp_path / "file")
     argv = ["sweep", "--tasks", "dial-turn", "--methods", "mr", "--seeds", "0", "--skip-rates", "0.5", *TINY,
             *options, "--out", str(out)]
     for extra in (["--dry-run"], []):
         assert main([*argv, *extra]) == 2
         assert capsys.readouterr().err == f"clarify: error: {message}\n"
-        assert sorted(p.name for p in tmp_path.iterdir()) == (["file"] if out.parent.name == "file" else [])
+        assert sorted(p.name for p in tmp_path.iterdir()) == (["file"] if out.parent.name == "file" else
+                                                              ["sweep"] if out.exists() else [])
+        if out.exists():
+            assert sorted(p.name for p in out.iterdir()) == ["config.json"]
 
 
 def test_parsers():

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from clarify.errors import ClarifyError
 from clarify.report.ablations import table4, table6
 from clarify.report.figures import plot_sweep
 from clarify.report.probes import probe_table
@@ -44,6 +45,7 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     (default ``root/report``)."""
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
+    check_report_folder(root, out)
     records, _ = collect_runs(root, skip=(out,))
     builds = (table1, claims_table, table2, table3, answered_table, reward_table, table4, table6, cost_table)
     tables = [t for build in builds if (t := build(records, paper)) is not None]
@@ -65,6 +67,20 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     files.append(_write_text(out / "report.md", report.markdown))
     files += plot_sweep(records, out / "figures")
     return report
+
+
+OTHERS_FILES = ("config.json", "summary.json", "sweep.json", "probe.json")
+"""Files a run, a sweep or a probe writes: a folder holding one is not the report's to write into."""
+
+
+def check_report_folder(root: Path, out: Path) -> None:
+    """The ClarifyError for a report folder that would mix the report into a run, a sweep or a probe, or
+    hide the runs it reads (the report skips its own folder)."""
+    if out.resolve() == root.resolve() or out.resolve() in root.resolve().parents:
+        raise ClarifyError(f"--out {out} holds {root}, whose runs the report reads; write it into another folder")
+    if found := next((name for name in OTHERS_FILES if (out / name).is_file()), None):
+        raise ClarifyError(f"--out {out} holds {found} (a run's, sweep's or probe's folder); write the report into "
+                           "another folder")
 
 
 def _write_text(path: Path, text: str) -> Path:

@@ -55,6 +55,8 @@ def check_sweep_dir(root: Path, grid: Grid, extend: bool = False, *, backend: st
         raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
     if root.exists() and not root.is_dir():
         raise ClarifyError(f"{root}: exists and is not a directory")
+    if found := next((name for name in ("config.json", "summary.json") if (root / name).is_file()), None):
+        raise ClarifyError(f"--out {root} holds a run ({found}), not a sweep; choose another folder")
     if (root / SWEEP_FILE).exists():
         if extend:
             grid = extend_grid(root, grid)
