@@ -3,6 +3,7 @@ spellings and positions; a bad command line is one exact line and exit 2; `sweep
 as `train --section.name` does."""
 
 import dataclasses
+import json
 import typing
 
 import pytest
@@ -10,6 +11,7 @@ import tyro
 
 from clarify import cli
 from clarify.configs import DERIVED_SETTINGS, RunConfig
+from clarify.data import load_dataset
 from clarify.sweep import OWN_OPTIONS, parse_set
 
 # (argv, the function it runs, {dotted attribute of the parsed options: value}); options spelt as the README
@@ -115,6 +117,14 @@ def test_every_command_is_covered():
         (["data", "probe", "f.h5", "--workers", "two"],
          "Error parsing --workers: invalid literal for int() with base 10: 'two'"),
         (["sweep", "--out", "s", "--ray-address"], "Missing value for argument '--ray_address'. Expected 1 values."),
+        (["data", "generate", "dial-turn", "--steps", "1000", "--episodes", "2", "--out", "f.h5"],
+         "--steps sets SAC's env steps and needs --source sac; --source scripted takes --episodes"),
+        (["data", "generate", "sweep-into", "--source", "sac", "--episodes", "3", "--out", "f.h5"],
+         "--episodes draws a scripted source's episodes; --source sac takes --steps"),
+        (["demo", "--workers", "0"], "--workers must be >= 1, got 0"),
+        (["plot", "nothere"], "nothere: no such run directory"),
+        (["label", "export", "nothere"], "nothere: no such run directory"),
+        (["label", "train", "nothere"], "nothere: no such run directory"),
     ],
 )
 def test_a_bad_command_line_is_one_exact_line_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):
@@ -237,3 +247,38 @@ def test_set_names_are_spelt_as_train_options(tmp_path, capsys):
                                         "dial-turn/mr/eps0.5_num_updates=10/seed0\n"
                                         "2 cells (0 finished, 2 to run); nothing written\n")
     assert not (tmp_path / "s").exists()
+
+
+def test_generate_refuses_an_existing_out_file_and_leaves_it_as_it_was(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep.h5").write_text("somebody's file")
+    assert cli.main(["data", "generate", "dial-turn", "--episodes", "2", "--workers", "1", "--out", "keep.h5"]) == 2
+    assert capsys.readouterr().err == ("clarify: error: --out keep.h5 already exists; pass --overwrite to replace it, "
+                                       "or choose another file\n")
+    assert (tmp_path / "keep.h5").read_text() == "somebody's file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.h5"]
+
+
+def test_generate_with_overwrite_replaces_the_file(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "f.h5").write_text("old")
+    argv = ["data", "generate", "dial-turn", "--episodes", "2", "--workers", "1", "--out", "f.h5", "--json"]
+    assert cli.main([*argv, "--overwrite"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 2
+    assert load_dataset(tmp_path / "f.h5").task == "dial-turn"
+
+
+def test_plot_and_label_export_say_a_file_is_not_a_run_directory(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    for argv in (["plot", "afile"], ["label", "export", "afile"]):
+        assert cli.main(argv) == 2
+        assert capsys.readouterr().err == "clarify: error: afile: a file, not a run directory\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_data_info_on_a_directory_says_it_is_one(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "adir").mkdir()
+    assert cli.main(["data", "info", "adir"]) == 2
+    assert capsys.readouterr().err == "clarify: error: adir: a directory, not a dataset file\n"

@@ -128,6 +128,8 @@ class DataGenerateArgs:
     """Seed."""
     workers: Annotated[int, _named("N")] = 2
     """Parallel worker processes."""
+    overwrite: bool = False
+    """Replace an existing --out file (without it, an existing file is an error and stays as it was)."""
     json: bool = False
     """Print the dataset summary as one JSON object."""
 
@@ -144,6 +146,8 @@ def _cut_sac_file(prefix_of: str, task: str, out: Path, quality: float | None, s
     source = load_dataset(prefix_of)
     if source.task != task:
         raise ClarifyError(f"--prefix_of {prefix_of} holds task {source.task!r}, not {task!r}")
+    if source.source != "sac":
+        raise ClarifyError(f"--prefix_of {prefix_of} is a {source.source!r} file; only a SAC file has runs to cut")
     dataset = prefix_of_runs(source, resolve_steps(get_task(task), quality, steps))
     save_dataset(dataset, out)
     return dataset
@@ -157,6 +161,13 @@ def cmd_data_generate(args: DataGenerateArgs) -> int:
     out = Path(args.out)
     if args.episodes is not None and args.episodes < 1:
         raise ClarifyError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.steps is not None and args.source != "sac":
+        raise ClarifyError(f"--steps sets SAC's env steps and needs --source sac; --source {args.source} takes "
+                           "--episodes")
+    if args.episodes is not None and args.source == "sac":
+        raise ClarifyError("--episodes draws a scripted source's episodes; --source sac takes --steps")
+    if out.is_file() and not args.overwrite:
+        raise ClarifyError(f"--out {out} already exists; pass --overwrite to replace it, or choose another file")
     if args.prefix_of is not None:
         if args.source != "sac":
             raise ClarifyError(f"--prefix_of cuts a SAC file's runs; it needs --source sac, got --source {args.source}")
@@ -443,8 +454,6 @@ def cmd_demo(args: DemoArgs) -> int:
         return 0
     from clarify.demo import run_demo
 
-    if args.seeds < 1 or args.workers < 1:
-        raise ClarifyError("--seeds and --workers must be >= 1")
     run_demo(
         Path(args.out or "runs/demo"),
         tasks=tuple(args.tasks.split(",")),
