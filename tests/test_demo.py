@@ -18,7 +18,7 @@ from clarify.cli import main
         (["--tasks", "walker-walk"],
          "--tasks walker-walk: the demo generates scripted data, which covers Metaworld tasks only; for walker-walk, "
          "make SAC data with `clarify data generate walker-walk --source sac --out FILE` and run `clarify train`"),
-        (["--seeds", "0"], "--seeds and --workers must be >= 1"),
+        (["--seeds", "0"], "--seeds must be >= 1, got 0"),
     ],
 )
 def test_a_bad_demo_option_is_refused_before_any_dataset(tmp_path, monkeypatch, capsys, options, message):

@@ -290,7 +290,7 @@ CASES: dict[str, Case] = {
         expect=readme_table_rows(),
     ),
     # -- docs/architecture.md ------------------------------------------------------------------------
-    "clarify train ─► configs.resolve(profile, options) ─► pipeline.Run(config, dataset, out)": Case(
+    "clarify train ─► configs.resolve(profile), tyro's options over it ─► pipeline.Run(config, dataset, out)": Case(
         "skip", "the first line of a diagram, not a command"
     ),
     # -- docs/datasets.md ----------------------------------------------------------------------------

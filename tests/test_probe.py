@@ -135,8 +135,9 @@ def test_probe_trains_each_row_and_writes_its_figures(dataset_file, tmp_path):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--rows", "true,bogus"], "probe rows must be distinct, among true, zero, bc, mr, got true,bogus"),
-        (["--rows", "true,true"], "probe rows must be distinct, among true, zero, bc, mr, got true,true"),
+        (["--rows", "true,bogus"], "unknown probe row(s) bogus; known: true, zero, bc, mr"),
+        (["--rows", "true,true"],
+         "probe rows must be distinct and at least one, among true, zero, bc, mr, got true,true"),
         (["--seeds", "0,x"], "--seeds takes comma-separated integers, got '0,x'"),
         (["--seeds", "1,1"], "probe seeds must be distinct"),
         (["--seeds", "-1"], "seed"),

@@ -633,6 +633,8 @@ def test_corrupt_config_or_summary_is_one_line(tmp_path, which, content):
     with pytest.raises(ClarifyError) as error:
         run.read_config() if which == "config" else run.read_summary()
     one_line(error, f"{path}: not valid JSON")
+    if content == '{"task": "dial-t':  # the decoder's message, then where: "starting at: line 1 column 10"
+        assert one_line(error).endswith("(Unterminated string starting at: line 1 column 10)")
     if which == "config":
         for call in (lambda: run.check_or_write_config(PAYLOAD), lambda: run.is_finished(PAYLOAD)):
             with pytest.raises(ClarifyError) as error:
@@ -659,7 +661,8 @@ def test_plot_run_refuses_what_is_not_a_run_and_creates_nothing(tmp_path, case):
     with pytest.raises(ClarifyError) as error:
         plot_run(root)
     missing = "config.json" if case == "metrics only" else "metrics.jsonl"
-    assert one_line(error) == f"{root}: not a run directory (no {missing})"
+    expected = f"{root}: no such run directory" if case == "missing" else f"{root}: not a run directory (no {missing})"
+    assert one_line(error) == expected
     assert listing(tmp_path) == before
 
 

@@ -85,8 +85,9 @@ def check_demo(out: Path, tasks: tuple[str, ...], methods: tuple[str, ...], seed
     from clarify.runs import check_writable
     from clarify.tasks import get_task
 
-    if seeds < 1 or workers < 1:
-        raise ClarifyError("--seeds and --workers must be >= 1")
+    for option, value in (("--seeds", seeds), ("--workers", workers)):
+        if value < 1:
+            raise ClarifyError(f"{option} must be >= 1, got {value}")
     _names(tasks, "--tasks")
     _names(methods, "--methods")
     for task in tasks:

@@ -132,10 +132,12 @@ def probe(
 
     if profile not in PROFILES:
         raise ClarifyError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
-    unknown = [r for r in rows if r not in PROBE_ROWS]
-    if unknown or not rows or len(set(rows)) != len(rows):
-        known, given = ", ".join(PROBE_ROWS), ",".join(rows) or "none"
-        raise ClarifyError(f"probe rows must be distinct, among {known}, got {given}")
+    known = ", ".join(PROBE_ROWS)
+    if unknown := [r for r in rows if r not in PROBE_ROWS]:
+        raise ClarifyError(f"unknown probe row(s) {', '.join(unknown)}; known: {known}")
+    if not rows or len(set(rows)) != len(rows):
+        given = ",".join(rows) or "none"
+        raise ClarifyError(f"probe rows must be distinct and at least one, among {known}, got {given}")
     if not seeds or len(set(seeds)) != len(seeds):
         raise ClarifyError(f"probe seeds must be distinct and at least one, got {list(seeds)}")
     for seed in seeds:

@@ -177,7 +177,7 @@ def read_json(path: PathLike) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as error:
         where = f"line {error.lineno} column {error.colno}"
-        raise ClarifyError(f"{path}: not valid JSON ({error.msg} at {where})") from None
+        raise ClarifyError(f"{path}: not valid JSON ({error.msg}: {where})") from None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -349,6 +349,16 @@ def file_digest(path: PathLike) -> str:
 # --------------------------------------------------------------------------------------------------
 # Writable output locations
 # --------------------------------------------------------------------------------------------------
+
+
+def require_directory(path: PathLike, what: str = "run directory") -> Path:
+    """``path`` as a Path when it is an existing directory; else the ClarifyError that says what it is instead."""
+    path = Path(path)
+    if not path.exists():
+        raise ClarifyError(f"{path}: no such {what}")
+    if not path.is_dir():
+        raise ClarifyError(f"{path}: a file, not a {what}")
+    return path
 
 
 def check_writable(path: PathLike, *, directory: bool = True, need_bytes: int = 0) -> Path:

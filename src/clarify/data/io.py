@@ -101,6 +101,8 @@ def save_dataset(dataset: OfflineDataset, path: str | os.PathLike) -> Path:
 def load_dataset(path: str | os.PathLike) -> OfflineDataset:
     """Read and validate a dataset file."""
     path = Path(path)
+    if path.is_dir():
+        raise ClarifyError(f"{path}: a directory, not a dataset file")
     if not path.is_file():
         raise ClarifyError(f"{path}: no such dataset file")
     try:

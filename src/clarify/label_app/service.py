@@ -23,7 +23,7 @@ from clarify.errors import ClarifyError
 from clarify.feedback.labels import Label, is_answered
 from clarify.label_app.store import LabelStore, labels_arrays
 from clarify.label_app.videos import DEFAULT_SIZE, DatasetRenderer, Renderer, VideoCache
-from clarify.runs import RunDir, file_digest, save_npz
+from clarify.runs import RunDir, file_digest, require_directory, save_npz
 
 TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_.~-]{16,256}")
 VIDEOS = "videos"
@@ -244,7 +244,7 @@ def serve(
 def export(run_dir: str | Path) -> Path:
     """Write ``labels.npz`` (the run contract: start0, start1, label, round) from every live answer in the
     run's database; refused while a server holds the run. Returns the path."""
-    run = RunDir(run_dir)
+    run = RunDir(require_directory(run_dir))
     if not is_human_run(run.root):
         raise ClarifyError(f"{run.root}: no {LabelStore.FILE} (not a human run)")
     with run.lock():
@@ -258,7 +258,7 @@ def export(run_dir: str | Path) -> Path:
 
 def train_policy(run_dir: str | Path, progress: bool = True) -> dict:
     """Train and evaluate the policy of a human run whose label budget is spent; returns the summary."""
-    run_dir = Path(run_dir)
+    run_dir = require_directory(run_dir)
     if not is_human_run(run_dir):
         raise ClarifyError(f"{run_dir}: no {LabelStore.FILE} (not a human run)")
     run = _open_run(run_dir, None, None, None, progress=progress)

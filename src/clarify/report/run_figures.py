@@ -12,7 +12,7 @@ import numpy as np
 
 from clarify.errors import ClarifyError
 from clarify.report.figures import has_fields, pyplot, save_figure
-from clarify.runs import RunDir, load_torch, os_error
+from clarify.runs import RunDir, load_torch, os_error, require_directory
 
 
 def plot_run(root: str | Path) -> list[Path]:
@@ -22,7 +22,7 @@ def plot_run(root: str | Path) -> list[Path]:
     when present, summary.json and the encoder checkpoint. A path that is not a run directory is
     a ClarifyError, and nothing is created there.
     """
-    run = RunDir(root)
+    run = RunDir(require_directory(root))
     for required in (run.metrics, run.config):
         if not required.is_file():
             raise ClarifyError(f"{run.root}: not a run directory (no {required.name})")
