@@ -681,7 +681,8 @@ class SweepArgs:
     extend: bool = False
     """Add this grid's cells to the sweep in --out (its cells keep their directories; finished ones do not re-run)."""
     dry_run: bool = False
-    """List the cells after every check a real run makes (--out's sweep included) and exit; nothing is written."""
+    """List the cells after every check a real run makes (--out's sweep included) and exit; nothing is written.
+    A Ray cluster is not contacted: a --ray-address nobody answers fails when the real run joins it."""
 
 
 def _set_option(text: str) -> str:
