@@ -146,9 +146,11 @@ def _cut_sac_file(prefix_of: str, task: str, out: Path, quality: float | None, s
     source = load_dataset(prefix_of)
     if source.task != task:
         raise ClarifyError(f"--prefix_of {prefix_of} holds task {source.task!r}, not {task!r}")
-    if source.source != "sac":
-        raise ClarifyError(f"--prefix_of {prefix_of} is a {source.source!r} file; only a SAC file has runs to cut")
-    dataset = prefix_of_runs(source, resolve_steps(get_task(task), quality, steps))
+    cut_steps = resolve_steps(get_task(task), quality, steps)
+    try:
+        dataset = prefix_of_runs(source, cut_steps)
+    except ClarifyError as error:
+        raise ClarifyError(f"--prefix_of {prefix_of}: {error}") from None
     save_dataset(dataset, out)
     return dataset
 

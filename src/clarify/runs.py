@@ -351,6 +351,17 @@ def file_digest(path: PathLike) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
+RUN_FILES = ("config.json", "summary.json")
+"""Files that make a folder a run directory."""
+OWNED_FOLDER_FILES = (*RUN_FILES, "error.json", "sweep.json", "probe.json")
+"""Files that make a folder a run's, a failed sweep cell's, a sweep's or a probe's: no place for another's files."""
+
+
+def owner_file(folder: PathLike, names: tuple[str, ...] = OWNED_FOLDER_FILES) -> str | None:
+    """The first of ``names`` that ``folder`` holds (the file that says whose folder it is), or None."""
+    return next((name for name in names if (Path(folder) / name).exists()), None)
+
+
 def require_directory(path: PathLike, what: str = "run directory") -> Path:
     """``path`` as a Path when it is an existing directory; else the ClarifyError that says what it is instead."""
     path = Path(path)

@@ -31,7 +31,7 @@ from clarify.feedback.labels import Label
 from clarify.feedback.queries import sample_queries
 from clarify.label_app.store import LabelStore
 from clarify.label_app.videos import DEFAULT_SIZE, DatasetRenderer, Renderer, VideoCache
-from clarify.runs import file_digest, write_json
+from clarify.runs import file_digest, owner_file, write_json
 from clarify.tasks import get_task
 
 PAPER_RD = {"metaworld": (300.0, 100.0, 10.0), "dmc": (30.0, 10.0, 1.0)}
@@ -279,12 +279,7 @@ def open_calibration(task: str, dataset: str | Path, out: str | Path, *, segment
         raise
 
 
-RUN_FILES = ("config.json", "summary.json", "error.json", "sweep.json")
-"""Files that make a folder a run directory, a sweep cell or a sweep: no place for a calibration."""
-
-
 def _check_not_a_run(out: Path) -> None:
     """A calibration's database in a run directory would make it a human run (``clarify train`` refuses it)."""
-    for name in RUN_FILES:
-        if (out / name).exists():
-            raise ClarifyError(f"{out} holds a run or a sweep ({name}): a calibration needs a folder of its own")
+    if name := owner_file(out):
+        raise ClarifyError(f"{out} holds a run or a sweep ({name}): a calibration needs a folder of its own")

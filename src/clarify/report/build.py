@@ -22,7 +22,7 @@ from clarify.report.tables import (
     table2,
     table3,
 )
-from clarify.runs import atomic_write, os_error
+from clarify.runs import atomic_write, os_error, owner_file
 
 
 @dataclass
@@ -69,16 +69,12 @@ def write_report(root: str | Path, out: str | Path | None = None, paper: bool = 
     return report
 
 
-OTHERS_FILES = ("config.json", "summary.json", "sweep.json", "probe.json")
-"""Files a run, a sweep or a probe writes: a folder holding one is not the report's to write into."""
-
-
 def check_report_folder(root: Path, out: Path) -> None:
     """The ClarifyError for a report folder that would mix the report into a run, a sweep or a probe, or
     hide the runs it reads (the report skips its own folder)."""
     if out.resolve() == root.resolve() or out.resolve() in root.resolve().parents:
         raise ClarifyError(f"--out {out} holds {root}, whose runs the report reads; write it into another folder")
-    if found := next((name for name in OTHERS_FILES if (out / name).is_file()), None):
+    if found := owner_file(out):
         raise ClarifyError(f"--out {out} holds {found} (a run's, sweep's or probe's folder); write the report into "
                            "another folder")
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from clarify.errors import ClarifyError
-from clarify.runs import RunLock, check_writable
+from clarify.runs import RUN_FILES, RunLock, check_writable, owner_file
 from clarify.sweep.executor import make_executor, stopped_on_exit
 from clarify.sweep.grid import DATA_DIR, Cell, Grid
 from clarify.sweep.progress import Progress, duration
@@ -55,7 +55,7 @@ def check_sweep_dir(root: Path, grid: Grid, extend: bool = False, *, backend: st
         raise ClarifyError(f"--gpus-per-cell must be a fraction in (0, 1] or a whole number, got {gpus_per_cell}")
     if root.exists() and not root.is_dir():
         raise ClarifyError(f"{root}: exists and is not a directory")
-    if found := next((name for name in ("config.json", "summary.json") if (root / name).is_file()), None):
+    if found := owner_file(root, RUN_FILES):
         raise ClarifyError(f"--out {root} holds a run ({found}), not a sweep; choose another folder")
     if (root / SWEEP_FILE).exists():
         if extend:
