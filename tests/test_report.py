@@ -442,3 +442,21 @@ def test_welch_against_a_set_without_spread_is_computed_without_a_precision_warn
     half_width = stats.t.ppf(0.975, 1) * stats.sem(spread)
     assert p_value == pytest.approx(stats.ttest_1samp(spread, 0.5).pvalue)
     assert (low, high) == pytest.approx((0.703 - 0.5 - half_width, 0.703 - 0.5 + half_width))
+
+
+def test_a_method_keeps_its_colour_in_every_panel_whichever_methods_a_task_lacks():
+    from clarify.report.figures import line_colours
+    from clarify.report.records import RunRecord
+
+    def record(task: str, method: str, variant: str = "") -> RunRecord:
+        return RunRecord(Path(f"{task}-{method}"), "finished", task, method, 0, 0.5, 100, "smoke", {},
+                         variant=variant)
+
+    runs = [record("hammer", "iql-gt"), record("hammer", "mr"), record("hammer", "clarify"),
+            record("hammer", "clarify", "after_accept=weighted"), record("dial-turn", "mr"),
+            record("dial-turn", "clarify")]
+    colours = line_colours(runs)
+    assert list(colours) == [("iql-gt", ""), ("mr", ""), ("clarify", ""), ("clarify", "after_accept=weighted")]
+    # one mapping for every panel: dial-turn's mr and clarify draw in hammer's C1 and C2, not in C0 and C1
+    assert [colours[("mr", "")], colours[("clarify", "")]] == ["C1", "C2"]
+    assert len(set(colours.values())) == 4

@@ -26,7 +26,8 @@ def pyplot():
 
 def save_figure(fig, path: Path, plt) -> Path:
     try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
+        # "tight" keeps a legend placed beside the axes inside the image
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight"))
     finally:
         plt.close(fig)
     return path
@@ -75,6 +76,13 @@ def _curves(records: list[RunRecord]) -> dict[str, list[tuple[list, list]]]:
     return out
 
 
+def line_colours(runs: list[RunRecord]) -> dict[tuple[str, str], str]:
+    """One colour per (method, variant) over every task, so a method keeps its colour from panel to panel
+    whichever methods a task lacks."""
+    lines = sorted({(r.method, r.variant) for r in runs}, key=lambda mv: (method_order(mv[0]), mv[1]))
+    return {mv: f"C{i % 10}" for i, mv in enumerate(lines)}
+
+
 def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
     """Learning curves and clarity per round: one figure per skip rate, a panel per task, a line per method
     (mean over finished seeds, shaded ± std), at the budget Table 1 shows."""
@@ -88,14 +96,14 @@ def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
     for skip in sorted({r.skip_rate for r in finished if not math.isnan(r.skip_rate)}):
         runs = [r for r in finished if r.budget == budgets[r.task]
                 and (r.skip_rate == skip or not asks_queries(r.method, records))]
+        colours = line_colours(runs)
         figures = (("policy", "score", "learning_curves"), ("clarity", "batch clarity ratio", "clarity_per_round"))
         for kind, ylabel, name in figures:
             fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
             drawn = False
             for ax, task in zip(axes[0], tasks):
-                lines = sorted({(r.method, r.variant) for r in runs if r.task == task},
-                               key=lambda mv: (method_order(mv[0]), mv[1]))
-                for i, mv in enumerate(lines):
+                lines = [mv for mv in colours if any(r.task == task and (r.method, r.variant) == mv for r in runs)]
+                for mv in lines:
                     curves = _curves([r for r in runs if r.task == task and (r.method, r.variant) == mv])[kind]
                     points: dict[float, list[float]] = {}
                     for xs, ys in curves:
@@ -106,16 +114,22 @@ def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
                     x = np.array(sorted(points))
                     mean = np.array([np.mean(points[v]) for v in x])
                     std = np.array([np.std(points[v]) for v in x])
-                    ax.plot(x, mean, "o-", ms=3, color=f"C{i}", label=row_label(*mv))
-                    ax.fill_between(x, mean - std, mean + std, color=f"C{i}", alpha=0.2)
+                    ax.plot(x, mean, "o-", ms=3, color=colours[mv], label=row_label(*mv))
+                    ax.fill_between(x, mean - std, mean + std, color=colours[mv], alpha=0.2)
                     drawn = True
                 ax.set(title=task, xlabel="IQL updates" if kind == "policy" else "labels", ylabel=ylabel)
                 if kind == "clarity":
                     ax.set_ylim(0, 1.02)
-                if ax.has_data():
-                    ax.legend(fontsize=7)
             fig.suptitle(f"skip rate {skip:g}")
             fig.tight_layout()
+            # one legend beside the panels: inside an axes, a variant's long label covers the curves
+            labels: dict[str, object] = {}
+            for ax in axes[0]:
+                for handle, label in zip(*ax.get_legend_handles_labels()):
+                    labels.setdefault(label, handle)
+            if labels:
+                fig.legend(list(labels.values()), list(labels), loc="upper left", bbox_to_anchor=(1.0, 0.92),
+                           fontsize=7, frameon=False)
             if drawn:
                 written.append(save_figure(fig, folder / f"{name}_eps{skip:g}.png", plt))
             else:
