@@ -97,16 +97,20 @@ def plot_sweep(records: list[RunRecord], folder: Path) -> list[Path]:
         runs = [r for r in finished if r.budget == budgets[r.task]
                 and (r.skip_rate == skip or not asks_queries(r.method, records))]
         colours = line_colours(runs)
+        groups: dict[tuple[str, tuple[str, str]], list[RunRecord]] = {}
+        for r in runs:
+            groups.setdefault((r.task, (r.method, r.variant)), []).append(r)
+        curves_of = {key: _curves(group) for key, group in groups.items()}  # each metrics.jsonl read once
         figures = (("policy", "score", "learning_curves"), ("clarity", "batch clarity ratio", "clarity_per_round"))
         for kind, ylabel, name in figures:
             fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
             drawn = False
             for ax, task in zip(axes[0], tasks):
-                lines = [mv for mv in colours if any(r.task == task and (r.method, r.variant) == mv for r in runs)]
-                for mv in lines:
-                    curves = _curves([r for r in runs if r.task == task and (r.method, r.variant) == mv])[kind]
+                for mv in colours:
+                    if (task, mv) not in curves_of:
+                        continue
                     points: dict[float, list[float]] = {}
-                    for xs, ys in curves:
+                    for xs, ys in curves_of[task, mv][kind]:
                         for x, y in zip(xs, ys):
                             points.setdefault(x, []).append(y)
                     if not points:
